@@ -1,0 +1,36 @@
+"""Launch stfm_ros matcher_node with config/matcher.yaml (needs a ROS 2 install with launch_ros).
+
+    ros2 launch stfm_ros matcher.launch.py image0:=/left/image_rect image1:=/right/image_rect \
+        camera_info0:=/left/camera_info camera_info1:=/right/camera_info mode:=student
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+INPUTS = ("image0", "image1", "camera_info0", "camera_info1", "depth0", "depth1")
+
+
+def generate_launch_description() -> LaunchDescription:
+    config = os.path.join(get_package_share_directory("stfm_ros"), "config", "matcher.yaml")
+    arguments = [DeclareLaunchArgument(name, default_value=name, description=f"topic remapped to {name}")
+                 for name in INPUTS]
+    arguments += [
+        DeclareLaunchArgument("mode", default_value="student", description="student | teacher"),
+        DeclareLaunchArgument("weights", default_value="", description="checkpoint path ('' = embedded)"),
+        DeclareLaunchArgument("params_file", default_value=config, description="parameter file"),
+    ]
+    node = Node(
+        package="stfm_ros",
+        executable="matcher_node",
+        name="matcher_node",
+        output="screen",
+        parameters=[LaunchConfiguration("params_file"),
+                    {"mode": LaunchConfiguration("mode"), "weights": LaunchConfiguration("weights")}],
+        remappings=[(name, LaunchConfiguration(name)) for name in INPUTS],
+    )
+    return LaunchDescription([*arguments, node])

@@ -1,0 +1,148 @@
+"""The assembled network: images in, coarse and fine matches out, every step callable on its own.
+
+The trainer calls the steps one by one (it needs the coarse scores for the losses and inserts ground
+truth matches before the fine level); inference calls `forward`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..config import ModelConfig
+from .attention import FeatureTransformer
+from .backbone import ResNetFPN
+from .coarse import CoarseMatches, CoarseScores, cell_keypoints, dual_softmax, select_matches
+from .fine import FineWindows, expectation
+from .position import SinePositionEncoding
+
+COARSE_SCALE = 8  # coarse map = 1/8 of the input
+FINE_SCALE = 2  # fine map = 1/2 of the input
+
+
+@dataclass
+class CoarseFeatures:
+    """Transformed coarse features and raw fine maps of one batch of pairs.
+
+    feat_c0 (B, L, Cc), feat_c1 (B, S, Cc); feat_f0 (B, Cf, H0/2, W0/2), feat_f1 (B, Cf, H1/2, W1/2);
+    shape0_c = (H0/8, W0/8), shape1_c; mask0_c (B, L) / mask1_c (B, S) bool or None (True = valid cell).
+    """
+
+    feat_c0: Tensor
+    feat_c1: Tensor
+    feat_f0: Tensor
+    feat_f1: Tensor
+    shape0_c: tuple[int, int]
+    shape1_c: tuple[int, int]
+    mask0_c: Optional[Tensor]
+    mask1_c: Optional[Tensor]
+
+
+@dataclass
+class Matches:
+    """Matches of a batch, in network-input pixels. All (M,) or (M, k).
+
+    b_ids, i_ids, j_ids: batch index and coarse cells; confidence: dual-softmax score;
+    keypoints0_c / keypoints1_c: cell corners; keypoints0 = keypoints0_c; keypoints1: refined;
+    expec_f (M, 3): fine offset in window coordinates and its std; scores: the coarse scores.
+    """
+
+    b_ids: Tensor
+    i_ids: Tensor
+    j_ids: Tensor
+    confidence: Tensor
+    keypoints0_c: Tensor
+    keypoints1_c: Tensor
+    keypoints0: Tensor
+    keypoints1: Tensor
+    expec_f: Tensor
+    scores: CoarseScores
+
+
+class STFMNet(nn.Module):
+    """LoFTR / 3DG-STFM matcher network. Submodule names are those of the released checkpoints."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = ResNetFPN(config.in_channels, config.initial_dim, config.block_dims)
+        self.pos_encoding = SinePositionEncoding(config.d_coarse, config.temp_bug_fix)
+        self.loftr_coarse = FeatureTransformer(config.d_coarse, config.coarse_nhead,
+                                               ["self", "cross"] * config.coarse_layers)
+        self.fine_preprocess = FineWindows(config.d_coarse, config.d_fine, config.concat_coarse_feat)
+        self.loftr_fine = FeatureTransformer(config.d_fine, config.fine_nhead, ["self", "cross"] * config.fine_layers)
+
+    def encode(self, image0: Tensor, image1: Tensor, mask0: Optional[Tensor] = None,
+               mask1: Optional[Tensor] = None) -> CoarseFeatures:
+        """image* (B, in_channels, H*, W*) normalised, H and W multiples of 8; mask* (B, H*, W*) bool
+        (True = real pixel, for padded inputs) -> CoarseFeatures."""
+        for name, image in (("image0", image0), ("image1", image1)):
+            if image.shape[1] != self.config.in_channels:
+                raise ValueError(f"{name} has {image.shape[1]} channels, the model takes {self.config.in_channels}")
+            if image.shape[2] % COARSE_SCALE or image.shape[3] % COARSE_SCALE:
+                raise ValueError(f"{name} is {tuple(image.shape[2:])}: height and width must be multiples of 8")
+        if image0.shape == image1.shape:  # one backbone call for both: half the launches
+            coarse, fine = self.backbone(torch.cat([image0, image1], dim=0))
+            (c0, c1), (f0, f1) = coarse.chunk(2), fine.chunk(2)
+        else:
+            c0, f0 = self.backbone(image0)
+            c1, f1 = self.backbone(image1)
+        shape0_c, shape1_c = (c0.shape[2], c0.shape[3]), (c1.shape[2], c1.shape[3])
+        feat_c0 = self.pos_encoding(c0).flatten(2).transpose(1, 2)
+        feat_c1 = self.pos_encoding(c1).flatten(2).transpose(1, 2)
+        mask0_c = _coarse_mask(mask0, shape0_c)
+        mask1_c = _coarse_mask(mask1, shape1_c)
+        feat_c0, feat_c1 = self.loftr_coarse(feat_c0, feat_c1, mask0_c, mask1_c)
+        return CoarseFeatures(feat_c0, feat_c1, f0, f1, shape0_c, shape1_c, mask0_c, mask1_c)
+
+    def score(self, feats: CoarseFeatures) -> CoarseScores:
+        return dual_softmax(feats.feat_c0, feats.feat_c1, self.config.dsmax_temperature, feats.mask0_c,
+                            feats.mask1_c)
+
+    def refine(self, feats: CoarseFeatures, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor,
+               window_size: int) -> Tensor:
+        """Fine expectation at the given coarse matches (M,) -> expec_f (M, 3)."""
+        if b_ids.numel() == 0:
+            return feats.feat_f0.new_zeros((0, 3))
+        stride = feats.feat_f0.shape[2] // feats.shape0_c[0]
+        win0, win1 = self.fine_preprocess(feats.feat_f0, feats.feat_f1, feats.feat_c0, feats.feat_c1, b_ids, i_ids,
+                                          j_ids, feats.shape0_c[1], feats.shape1_c[1], stride, window_size)
+        win0, win1 = self.loftr_fine(win0, win1)
+        return expectation(win0, win1)
+
+    def forward(self, image0: Tensor, image1: Tensor, mask0: Optional[Tensor] = None, mask1: Optional[Tensor] = None,
+                *, match_threshold: Optional[float] = None, border_rm: Optional[int] = None,
+                window_size: Optional[int] = None) -> Matches:
+        """Images (B, C, H, W) -> Matches. Settings default to the config's."""
+        cfg = self.config
+        threshold = cfg.match_threshold if match_threshold is None else match_threshold
+        border = cfg.border_rm if border_rm is None else border_rm
+        window = cfg.window_size if window_size is None else window_size
+        feats = self.encode(image0, image1, mask0, mask1)
+        scores = self.score(feats)
+        coarse = select_matches(scores.conf, threshold, border, feats.shape0_c, feats.shape1_c, feats.mask0_c,
+                                feats.mask1_c)
+        expec_f = self.refine(feats, coarse.b_ids, coarse.i_ids, coarse.j_ids, window)
+        return assemble_matches(coarse, expec_f, scores, feats, window)
+
+
+def assemble_matches(coarse: CoarseMatches, expec_f: Tensor, scores: CoarseScores, feats: CoarseFeatures,
+                     window_size: int) -> Matches:
+    """Pixel coordinates of coarse matches and their fine refinement (network-input pixels)."""
+    kpts0_c = cell_keypoints(coarse.i_ids, feats.shape0_c[1], COARSE_SCALE)
+    kpts1_c = cell_keypoints(coarse.j_ids, feats.shape1_c[1], COARSE_SCALE)
+    kpts1_f = kpts1_c + expec_f[:, :2].float() * (window_size // 2) * FINE_SCALE
+    return Matches(coarse.b_ids, coarse.i_ids, coarse.j_ids, coarse.confidence.float(), kpts0_c, kpts1_c, kpts0_c,
+                   kpts1_f, expec_f, scores)
+
+
+def _coarse_mask(mask: Optional[Tensor], shape_c: tuple[int, int]) -> Optional[Tensor]:
+    """(B, H, W) pixel mask -> (B, h*w) cell mask, nearest sampling as the reference code does."""
+    if mask is None:
+        return None
+    cells = F.interpolate(mask[:, None].float(), size=shape_c, mode="nearest")[:, 0] > 0.5
+    return cells.flatten(1)

@@ -1,0 +1,61 @@
+"""`stfm train teacher|student ...`"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from typing import Optional
+
+from .trainer import TrainConfig, Trainer, init_distributed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="stfm train", description="Train the RGB-D teacher or the distilled RGB "
+                                "student on synthetic RGB-D rooms. Launch with torchrun for several processes.")
+    p.add_argument("role", choices=["teacher", "student"])
+    p.add_argument("--out", required=True, help="run directory: last.ckpt (full state), model.pt, log.csv")
+    p.add_argument("--teacher", help="teacher checkpoint for distillation (student)")
+    p.add_argument("--unimodal", action="store_true", help="student without teacher (ground truth only)")
+    p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
+    p.add_argument("--model", default="lite", choices=["lite", "slim", "full"])
+    p.add_argument("--steps", type=int, default=100_000, help="total optimiser steps (also the schedule length)")
+    p.add_argument("--minutes", type=float, help="stop after this wall time (checkpoint written)")
+    p.add_argument("--batch-size", type=int, default=4, help="pairs per process and accumulation step")
+    p.add_argument("--accumulate", type=int, default=1)
+    p.add_argument("--lr", type=float, help="peak learning rate (default: 6e-3 * sqrt(global batch / 64))")
+    p.add_argument("--warmup", type=int, default=200)
+    p.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
+    p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    p.add_argument("--texture-dir", help="folder of photos used as textures (optional)")
+    p.add_argument("--photo-fraction", type=float, default=0.5, help="share of photo-plane pairs (with --texture-dir)")
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--val-pairs", type=int, default=48)
+    p.add_argument("--checkpoint-minutes", type=float, default=3.0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=66)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt if it exists")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(role=args.role, model=args.model, out_dir=args.out, teacher_checkpoint=args.teacher,
+                       use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
+                       batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
+                       height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,
+                       max_minutes=args.minutes, precision=args.precision, checkpoint_minutes=args.checkpoint_minutes,
+                       val_every=args.val_every, val_pairs=args.val_pairs, texture_dir=args.texture_dir, photo_fraction=args.photo_fraction,
+                       workers=args.workers, seed=args.seed)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    device = init_distributed()
+    cfg = config_from_args(args)
+    trainer = Trainer(cfg, device)
+    if args.resume and trainer.resume():
+        print(f"resumed {cfg.out_dir} at step {trainer.step}")
+    model = trainer.run()
+    if trainer.rank == 0:
+        print(f"wrote {model} after {trainer.step} steps ({trainer.pairs_seen} pairs); config: "
+              f"{dataclasses.asdict(cfg)}")
+    return 0

@@ -1,0 +1,117 @@
+"""ROS messages built from pipeline records: matches, relative pose, debug image, diagnostics.
+
+No node state: the node and the bag replay (which serialises these with
+``rclpy.serialization.serialize_message``) call the same builders.
+
+Topic contract:
+    matches (sensor_msgs/PointCloud2): one point per match, float32 fields x0 y0 x1 y1 confidence
+        (+ depth0 in metres in teacher mode), pixels of the images as received, strongest first;
+        header = image0's stamp and frame.
+    relative_pose (geometry_msgs/PoseWithCovarianceStamped): pose of camera 1 in camera 0's frame
+        (inverse of T_0to1), header = image0's stamp and frame. Student: the translation is a unit
+        vector and its covariance block is UNKNOWN_SCALE_VARIANCE; teacher: metres.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from sensor_msgs.msg import Image, PointCloud2
+
+from .conversions import make_header, numpy_to_image, pose_to_msg, structured_to_pointcloud2
+from .monitor import STAGES, MonitorSnapshot
+from .pipeline import PairResult
+from .problems import ProblemKind
+
+# Problems that describe the input but leave the output complete; they do not raise the level.
+NOTICE_KINDS = frozenset({ProblemKind.IMAGE_SIZE_MISMATCH, ProblemKind.DEPTH_NONFINITE, ProblemKind.DROPPED})
+MAX_DRAWN_MATCHES = 300
+
+
+def matches_msg(result: PairResult) -> PointCloud2:
+    return structured_to_pointcloud2(result.matches, make_header(result.stamp_ns, result.frame_id))
+
+
+def relative_pose_msg(result: PairResult) -> Optional[PoseWithCovarianceStamped]:
+    """None when the pipeline skipped the pose (result.pose_skipped_reason says why)."""
+    if result.pose is None:
+        return None
+    T = result.pose.T_1in0
+    return pose_to_msg(T[:3, :3], T[:3, 3], result.pose.covariance, result.stamp_ns, result.frame_id)
+
+
+def debug_image_msg(result: PairResult) -> Image:
+    """image0 | image1 side by side (rgb8) with the strongest matches drawn: green = pose inlier,
+    red = outlier, yellow = no pose estimated."""
+    image0, image1 = (_as_rgb(im) for im in (result.decoded.image0, result.decoded.image1))
+    height = max(image0.shape[0], image1.shape[0])
+    canvas = np.zeros((height, image0.shape[1] + image1.shape[1], 3), np.uint8)
+    canvas[: image0.shape[0], : image0.shape[1]] = image0
+    canvas[: image1.shape[0], image0.shape[1]:] = image1
+    m = result.matches[:MAX_DRAWN_MATCHES]
+    inliers = None if result.inliers is None else result.inliers[:MAX_DRAWN_MATCHES]
+    for i in range(len(m)):
+        colour = (255, 220, 0) if inliers is None else ((0, 220, 0) if inliers[i] else (230, 0, 0))
+        p0 = (int(round(m["x0"][i])), int(round(m["y0"][i])))
+        p1 = (int(round(m["x1"][i])) + image0.shape[1], int(round(m["y1"][i])))
+        cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+    return numpy_to_image(canvas, "rgb8", result.stamp_ns, result.frame_id)
+
+
+def _as_rgb(image: np.ndarray) -> np.ndarray:
+    return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
+
+
+def diagnostics_msg(snapshot: MonitorSnapshot, name: str, stamp_ns: int) -> DiagnosticArray:
+    """One DiagnosticStatus: level, a one-line summary and every figure as a key/value."""
+    serious = {k: n for k, n in snapshot.problems_in_period.items() if n and k not in NOTICE_KINDS}
+    if not snapshot.model_loaded:
+        level, summary = DiagnosticStatus.ERROR, f"no model loaded: {snapshot.model}"
+    elif serious:
+        level = DiagnosticStatus.WARN
+        summary = "problems: " + ", ".join(f"{k.value} x{n}" for k, n in serious.items())
+    else:
+        level, summary = DiagnosticStatus.OK, f"matching at {snapshot.processed_rate_hz:.1f} Hz"
+
+    def fmt(value: Optional[float], digits: int = 2) -> str:
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
+    values = [
+        ("model", snapshot.model),
+        ("period_s", fmt(snapshot.period_s, 3)),
+        ("processed_rate_hz", fmt(snapshot.processed_rate_hz)),
+        ("processed_total", str(snapshot.processed_total)),
+        *((f"input_rate_hz.{s}", fmt(rate)) for s, rate in snapshot.input_rate_hz.items()),
+        *((f"received_total.{s}", str(n)) for s, n in snapshot.received_total.items()),
+        ("latency_ms_p50", fmt(snapshot.latency_ms_p50, 1)),
+        ("latency_ms_max", fmt(snapshot.latency_ms_max, 1)),
+        ("last_latency_ms", fmt(snapshot.last_latency_ms, 1)),
+        *((f"{stage}_ms_mean", fmt(snapshot.stage_ms_mean.get(stage), 2)) for stage in STAGES),
+        ("dropped_total", str(snapshot.dropped_total)),
+        *((f"unmatched_total.{s}", str(n)) for s, n in snapshot.unmatched_total.items()),
+        ("last_num_matches", "n/a" if snapshot.last_num_matches is None else str(snapshot.last_num_matches)),
+        ("last_num_inliers", "n/a" if snapshot.last_num_inliers is None else str(snapshot.last_num_inliers)),
+        ("mean_num_inliers", fmt(snapshot.mean_num_inliers, 1)),
+        *((f"problem.{k.value}", str(n)) for k, n in snapshot.problems_total.items()),
+        ("last_error", snapshot.last_error or ""),
+    ]
+    status = DiagnosticStatus(
+        level=level,
+        name=name,
+        message=summary,
+        hardware_id="stfm",
+        values=[KeyValue(key=k, value=v) for k, v in values],
+    )
+    return DiagnosticArray(header=make_header(stamp_ns, ""), status=[status])
+
+
+def diagnostic_values(array: DiagnosticArray, name: str) -> Optional[dict[str, str]]:
+    """The key/values of the status called ``name`` (for tests and tools), or None if absent."""
+    for status in array.status:
+        if status.name == name:
+            return {kv.key: kv.value for kv in status.values}
+    return None

@@ -1,0 +1,304 @@
+"""Synthetic RGB-D pairs and sequences: determinism, format, overlap and geometric consistency."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stfm_core.data.sample import PairBatch, RGBDPair, collate_pairs
+from stfm_core.data.sequence import render_sequence
+from stfm_core.data.synthetic import (
+    TRAIN_SEEDS,
+    VALIDATION_SEEDS,
+    Faces,
+    PinholeView,
+    SyntheticConfig,
+    SyntheticPairDataset,
+    SyntheticScenes,
+    cast_rays,
+    look_at,
+    pair_overlap,
+)
+from stfm_core.data.textures import TextureKind
+from stfm_core.geometry import rotation_angle_deg, se3_inverse
+
+EXACT = SyntheticConfig(photometric=False, sensor_noise=False, depth_noise=False)
+SEEDS = (0, 1, 2, 3, 4, 5)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+@pytest.fixture(scope="module")
+def exact_pairs() -> list[RGBDPair]:
+    """Pairs without any noise or photometric change, for exact geometry checks."""
+    scenes = SyntheticScenes(config=EXACT)
+    return [scenes.render_pair(seed) for seed in SEEDS]
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples at (x, y) inside [0, W-1) x [0, H-1), and the (N, 4, ...) corner values."""
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    wx, wy = x - x0, y - y0
+    corners = np.stack([image[y0, x0], image[y0, x0 + 1], image[y0 + 1, x0], image[y0 + 1, x0 + 1]], axis=1)
+    weights = np.stack([(1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy], axis=1)
+    if image.ndim == 3:
+        weights = weights[..., None]
+    return (corners * weights).sum(axis=1), corners
+
+
+@dataclass
+class Reprojection:
+    """Random valid pixels of view 0 warped into view 1, kept where they land inside view 1 on
+    smooth valid depth (so the interpolated depth belongs to one surface)."""
+
+    rel_error: np.ndarray  # (N,) (depth1 at the landing point - z in camera 1) / z
+    colour0: np.ndarray  # (N, 3) float, image0 at the pixel
+    colour1: np.ndarray  # (N, 3) float, image1 bilinear at the landing point
+
+    @property
+    def occluded(self) -> np.ndarray:
+        return self.rel_error < -0.02  # view 1 sees something in front of the point
+
+    @property
+    def see_through(self) -> np.ndarray:
+        return self.rel_error > 0.02  # view 1 sees past the point: impossible if consistent
+
+
+def reproject(depth0: np.ndarray, depth1: np.ndarray, K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray,
+              image0: np.ndarray, image1: np.ndarray, n: int = 4000, seed: int = 0) -> Reprojection:
+    rng = np.random.default_rng(seed)
+    ys, xs = np.nonzero(depth0 > 0)
+    pick = rng.choice(len(xs), size=min(n, len(xs)), replace=False)
+    xs, ys = xs[pick], ys[pick]
+    z0 = depth0[ys, xs].astype(np.float64)
+    X0 = np.stack([(xs - K0[0, 2]) / K0[0, 0] * z0, (ys - K0[1, 2]) / K0[1, 1] * z0, z0], axis=1)
+    X1 = X0 @ T_0to1[:3, :3].T + T_0to1[:3, 3]
+    z1 = X1[:, 2]
+    x1 = K1[0, 0] * X1[:, 0] / z1 + K1[0, 2]
+    y1 = K1[1, 1] * X1[:, 1] / z1 + K1[1, 2]
+    height, width = depth1.shape
+    inside = (z1 > 0.05) & (x1 >= 1) & (x1 < width - 2) & (y1 >= 1) & (y1 < height - 2)
+    xs, ys, x1, y1, z1 = xs[inside], ys[inside], x1[inside], y1[inside], z1[inside]
+    # Inverse depth is affine on a plane: its bilinear interpolation is exact when the four
+    # neighbours lie on one plane (i00 + i11 == i01 + i10), which also rules out depth edges.
+    with np.errstate(divide="ignore"):
+        inverse_depth1 = np.where(depth1 > 0, 1.0 / depth1.astype(np.float64), 0.0)
+    inverse, corners = _bilinear(inverse_depth1, x1, y1)
+    planar = np.abs(corners[:, 0] + corners[:, 3] - corners[:, 1] - corners[:, 2]) < 1e-4 * corners.mean(axis=1)
+    smooth = (corners.min(axis=1) > 0) & (corners.max(axis=1) < 1.2 * corners.min(axis=1)) & planar
+    inverse = inverse[smooth]
+    colour1, _ = _bilinear(image1.astype(np.float64), x1[smooth], y1[smooth])
+    return Reprojection(
+        rel_error=(1.0 / inverse - z1[smooth]) / z1[smooth],
+        colour0=image0[ys[smooth], xs[smooth]].astype(np.float64),
+        colour1=colour1,
+    )
+
+
+def _pair_reprojection(pair: RGBDPair) -> Reprojection:
+    return reproject(pair.depth0, pair.depth1, pair.K0, pair.K1, pair.T_0to1, pair.image0, pair.image1)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_same_seed_same_pair_and_different_seeds_differ() -> None:
+    a, b = SyntheticScenes().render_pair(7), SyntheticScenes().render_pair(7)
+    for field in fields(RGBDPair):
+        va, vb = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb, err_msg=field.name)
+    c = SyntheticScenes().render_pair(8)
+    assert not np.array_equal(a.image0, c.image0)
+    assert not np.array_equal(a.depth0, c.depth0)
+    assert not np.allclose(a.T_0to1, c.T_0to1)
+
+
+def test_validation_seeds_are_held_out_of_training() -> None:
+    assert len(VALIDATION_SEEDS) == 200 and len(TRAIN_SEEDS) == 10**6
+    assert not any(seed in TRAIN_SEEDS for seed in VALIDATION_SEEDS)
+
+
+def test_pair_format() -> None:
+    pair = SyntheticScenes(size=(160, 120)).render_pair(3)
+    for image in (pair.image0, pair.image1):
+        assert image.shape == (120, 160, 3) and image.dtype == np.uint8
+    for depth in (pair.depth0, pair.depth1):
+        assert depth.shape == (120, 160) and depth.dtype == np.float32
+        assert np.isfinite(depth).all() and (depth >= 0).all()
+        assert 0.0 < np.mean(depth == 0) < 0.5, "the sensor model leaves some holes, not mostly holes"
+        assert depth.max() < 10.0
+    for K in (pair.K0, pair.K1):
+        assert K.shape == (3, 3) and K.dtype == np.float64
+        hfov = np.rad2deg(2 * np.arctan(80 / K[0, 0]))
+        assert 55 < hfov < 65
+    R = pair.T_0to1[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(pair.T_1to0 @ pair.T_0to1, np.eye(4), atol=1e-9)
+    assert pair.mask0 is None and pair.scale0 is None
+    assert pair.name == "synthetic_3"
+
+
+def test_camera_pairs_overlap_like_scannet(exact_pairs: list[RGBDPair]) -> None:
+    for pair in exact_pairs:
+        overlap = pair_overlap(pair.depth0, pair.depth1, pair.K0, pair.K1, pair.T_0to1)
+        assert 0.4 <= overlap <= 0.8, (pair.name, overlap)
+        assert 0.1 <= np.linalg.norm(pair.T_0to1[:3, 3]) <= 1.0
+        assert rotation_angle_deg(pair.T_0to1[:3, :3]) <= 30.0
+
+
+def test_depth_agrees_with_pose_and_intrinsics(exact_pairs: list[RGBDPair]) -> None:
+    for pair in exact_pairs:
+        warp = _pair_reprojection(pair)
+        visible = ~warp.occluded
+        assert len(warp.rel_error) > 500 and visible.mean() > 0.3, pair.name
+        # Only points grazing an object's outline (between pixel centres) may land just beside it.
+        assert warp.see_through.mean() < 0.003, (pair.name, np.sort(warp.rel_error)[-5:])
+        assert np.median(np.abs(warp.rel_error[visible])) < 1e-4, "exact geometry should agree to float precision"
+
+
+def test_reprojection_check_detects_a_wrong_pose(exact_pairs: list[RGBDPair]) -> None:
+    pair = exact_pairs[0]
+    wrong = pair.T_0to1.copy()
+    wrong[:3, 3] += [0.05, 0.0, 0.0]
+    warp = reproject(pair.depth0, pair.depth1, pair.K0, pair.K1, wrong, pair.image0, pair.image1)
+    assert np.median(np.abs(warp.rel_error[~warp.occluded])) > 1e-3
+
+
+def test_colours_agree_without_photometric_changes(exact_pairs: list[RGBDPair]) -> None:
+    for pair in exact_pairs:
+        warp = _pair_reprojection(pair)
+        visible = ~warp.occluded
+        difference = np.abs(warp.colour0[visible] - warp.colour1[visible]).mean(axis=1)
+        shuffled = np.abs(warp.colour0[visible] - np.roll(warp.colour1[visible], 1, axis=0)).mean(axis=1)
+        assert np.median(difference) < 3.0, pair.name
+        assert np.mean(difference) < 6.0, pair.name
+        assert np.median(shuffled) > 3 * np.median(difference) + 2.0, "the check must be able to fail"
+
+
+def test_photometric_changes_and_noise_change_the_images() -> None:
+    exact, real = SyntheticScenes(config=EXACT).render_pair(2), SyntheticScenes().render_pair(2)
+    np.testing.assert_array_equal(exact.T_0to1, real.T_0to1)  # same cameras...
+    assert np.abs(exact.image0.astype(int) - real.image0).mean() > 2.0  # ...different pictures
+    noisy_valid = (real.depth0 > 0)
+    rel = np.abs(real.depth0[noisy_valid] - exact.depth0[noisy_valid]) / exact.depth0[noisy_valid]
+    assert 0 < np.median(rel) < 0.01, "depth noise is small but present"
+
+
+def test_depth_is_z_depth_not_ray_length() -> None:
+    """A camera facing a wall square-on sees one constant depth (ray length would grow 20% to
+    the corners of a 60 degree view)."""
+    scene = SyntheticScenes(config=EXACT).pair_geometry(0).scene
+    room_only = replace(scene, boxes=(), faces=Faces(**{f.name: getattr(scene.faces, f.name)[:6]
+                                                         for f in fields(Faces)}))
+    lx, ly, _ = scene.room_size
+    eye = np.array([lx - 1.2, ly / 2, 1.5])
+    T = look_at(eye, eye + [1.0, 0.0, 0.0], roll=0.0)
+    K = np.array([[160 / np.tan(np.deg2rad(30)), 0, 159.5], [0, 160 / np.tan(np.deg2rad(30)), 119.5], [0, 0, 1]])
+    hits = cast_rays(room_only, PinholeView(K, T, (320, 240)))
+    assert (hits.face == 1).all(), "the wall x = Lx fills the view"
+    np.testing.assert_allclose(hits.depth, 1.2, rtol=1e-5)
+
+
+def _write_photo(path: Path, colour: tuple[int, int, int]) -> None:
+    image = np.zeros((300, 400, 3), np.uint8)
+    image[:] = colour
+    image[::20] = 255 - np.array(colour)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), image)
+
+
+def test_photo_textures_are_used_only_when_a_folder_is_given(tmp_path: Path) -> None:
+    _write_photo(tmp_path / "photos" / "a" / "one.jpg", (30, 200, 40))
+    _write_photo(tmp_path / "photos" / "b" / "two.png", (200, 30, 160))
+    (tmp_path / "photos" / "notes.txt").write_text("not an image")
+    with_photos = SyntheticScenes(tmp_path / "photos", size=(160, 120))
+    without = SyntheticScenes(size=(160, 120))
+    assert with_photos.atlas.kinds.count(TextureKind.PHOTO) == 2
+    assert TextureKind.PHOTO not in without.atlas.kinds
+
+    def photo_pixels(scenes: SyntheticScenes, seed: int) -> int:
+        geometry = scenes.pair_geometry(seed)
+        hits = cast_rays(geometry.scene, PinholeView(geometry.K, geometry.T_world_cam0, scenes.size))
+        kinds = np.array([scenes.atlas.kinds[t] == TextureKind.PHOTO for t in geometry.scene.faces.texture])
+        return int(kinds[hits.face].sum())
+
+    assert sum(photo_pixels(with_photos, seed) for seed in range(12)) > 0
+    assert sum(photo_pixels(without, seed) for seed in range(12)) == 0
+
+
+def test_empty_texture_folder_is_an_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="no"):
+        _ = SyntheticScenes(tmp_path).atlas
+
+
+def test_dataset_in_dataloader_workers_matches_direct_rendering() -> None:
+    seeds = list(VALIDATION_SEEDS[:4])
+    dataset = SyntheticPairDataset(seeds, size=(160, 120))
+    loader = torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=2, collate_fn=collate_pairs)
+    batches = list(loader)
+    assert len(batches) == 2 and all(isinstance(b, PairBatch) for b in batches)
+    batch = batches[0]
+    assert batch.image0.shape == (2, 3, 120, 160) and batch.depth0.shape == (2, 120, 160)
+    direct = SyntheticScenes(size=(160, 120)).render_pair(seeds[1])
+    np.testing.assert_array_equal(batch.image1[1].mul(255).round().byte().permute(1, 2, 0).numpy(), direct.image1)
+    np.testing.assert_array_equal(batch.depth0[1].numpy(), direct.depth0)
+    assert batch.names == [f"synthetic_{seeds[0]}", f"synthetic_{seeds[1]}"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Sequences
+
+
+@pytest.fixture(scope="module")
+def exact_sequence():
+    return render_sequence(4, 6, size=(160, 120), stereo_baseline=0.1, config=EXACT)
+
+
+def test_sequence_is_smooth_and_stereo_rig_is_fixed(exact_sequence) -> None:
+    frames = exact_sequence
+    assert len(frames) == 6
+    assert [f.stamp_s for f in frames] == pytest.approx([i / 30.0 for i in range(6)])
+    for a, b in zip(frames[:-1], frames[1:]):
+        motion = se3_inverse(b.T_world_left) @ a.T_world_left
+        assert 0.01 <= np.linalg.norm(motion[:3, 3]) <= 0.06
+        assert rotation_angle_deg(motion[:3, :3]) <= 4.0
+        np.testing.assert_array_equal(a.K, b.K)
+    rig = np.eye(4)
+    rig[0, 3] = 0.1  # right camera 10 cm along the left camera's x axis
+    for frame in frames:
+        np.testing.assert_array_equal(frame.T_left_right, rig)
+        assert frame.left.shape == (120, 160, 3) and frame.left.dtype == np.uint8
+        assert frame.right_depth.shape == (120, 160) and frame.right_depth.dtype == np.float32
+
+
+def test_sequence_poses_agree_with_its_depth(exact_sequence) -> None:
+    frames = exact_sequence
+    checks = [(frames[0].left_depth, frames[0].right_depth, se3_inverse(frames[0].T_left_right),
+               frames[0].left, frames[0].right)]
+    for a, b in zip(frames[:-1], frames[1:]):
+        checks.append((a.left_depth, b.left_depth, se3_inverse(b.T_world_left) @ a.T_world_left, a.left, b.left))
+    for depth0, depth1, T_0to1, image0, image1 in checks:
+        warp = reproject(depth0, depth1, frames[0].K, frames[0].K, T_0to1, image0, image1)
+        visible = ~warp.occluded
+        assert visible.mean() > 0.8, "consecutive frames see almost the same"
+        assert warp.see_through.mean() < 0.002
+        assert np.median(np.abs(warp.rel_error[visible])) < 1e-4
+
+
+def test_sequence_is_deterministic_and_noisy_by_default() -> None:
+    a = render_sequence(9, 2, size=(96, 72))
+    b = render_sequence(9, 2, size=(96, 72))
+    np.testing.assert_array_equal(a[1].left, b[1].left)
+    np.testing.assert_array_equal(a[1].T_world_left, b[1].T_world_left)
+    assert (a[0].left_depth == 0).any(), "sensor holes by default"
+    assert not np.array_equal(a[0].left, a[1].left)

@@ -1,0 +1,455 @@
+"""matcher_node over real DDS: the node in its own process, publishers/subscribers in this one.
+
+The node runs untrained lite checkpoints (real loading path; matches without meaning), small
+images and a fast diagnostics period. The accuracy test needs the embedded weights.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from typing import Any, Callable, Optional, TypeVar
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import QoSProfile
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from stfm_core import Matcher
+from stfm_core.errors import MissingWeightsError
+from stfm_core.geometry import angle_between_deg, rotation_angle_deg, se3_inverse
+from stfm_ros.conversions import msg_to_pose, ns_to_stamp, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
+from stfm_ros.pipeline import UNKNOWN_SCALE_VARIANCE
+from stfm_ros.problems import ProblemKind
+
+T = TypeVar("T")
+WIDTH, HEIGHT = 160, 120
+K = np.array([[130.0, 0, 79.5], [0, 130.0, 59.5], [0, 0, 1]])
+TIMEOUT = 30.0  # generous: two shared cores, a background training run
+QUEUE = 3  # sync_queue_size of the test nodes
+
+
+class Peer:
+    """The other end of the node: publishes inputs, collects outputs, sets parameters."""
+
+    def __init__(self, context: Any, namespace: str) -> None:
+        self.namespace = namespace
+        self.node = rclpy.create_node("stfm_test_peer", namespace=namespace, context=context)
+        qos = QoSProfile(depth=50)  # reliable: the node's best-effort inputs receive it
+        self.image_pubs = {name: self.node.create_publisher(Image, name, qos)
+                           for name in ("image0", "image1", "depth0", "depth1")}
+        self.info_pubs = [self.node.create_publisher(CameraInfo, f"camera_info{i}", qos) for i in (0, 1)]
+        self._cond = threading.Condition()
+        self.matches: dict[int, np.ndarray] = {}
+        self.match_frames: dict[int, str] = {}
+        self.poses: dict[int, PoseWithCovarianceStamped] = {}
+        self.diagnostics: Optional[dict[str, str]] = None
+        self.level, self.summary = b"", ""
+        self.diagnostics_seen = 0
+        self.node.create_subscription(PointCloud2, "matches", self._on_matches, QoSProfile(depth=50))
+        self.node.create_subscription(PoseWithCovarianceStamped, "relative_pose", self._on_pose, QoSProfile(depth=50))
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, QoSProfile(depth=50))
+        self.params = AsyncParameterClient(self.node, f"{namespace}/matcher_node")
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spinner.start()
+
+    # -- collecting ----------------------------------------------------------------------------------
+    def _on_matches(self, msg: PointCloud2) -> None:
+        with self._cond:
+            self.matches[stamp_to_ns(msg.header.stamp)] = pointcloud2_to_structured(msg)
+            self.match_frames[stamp_to_ns(msg.header.stamp)] = msg.header.frame_id
+            self._cond.notify_all()
+
+    def _on_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        with self._cond:
+            self.poses[stamp_to_ns(msg.header.stamp)] = msg
+            self._cond.notify_all()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == f"{self.namespace}/matcher_node: matching":
+                with self._cond:
+                    self.diagnostics = {kv.key: kv.value for kv in status.values}
+                    self.level, self.summary = status.level, status.message
+                    self.diagnostics_seen += 1
+                    self._cond.notify_all()
+
+    def wait(self, predicate: Callable[[], Optional[T]], what: str, timeout: float = TIMEOUT) -> T:
+        """Block until predicate() gives neither None nor False, and return that (re-checked on every
+        message, and every 0.1 s for graph changes, which arrive without a message)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while (value := predicate()) is None or value is False:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+                self._cond.wait(min(remaining, 0.1))
+            return value
+
+    def count(self, kind: ProblemKind) -> int:
+        return int(self.diagnostics[f"problem.{kind.value}"]) if self.diagnostics else 0
+
+    def wait_count_above(self, key: str, before: int) -> int:
+        return self.wait(lambda: self.diagnostics and int(self.diagnostics[key]) > before and int(self.diagnostics[key]),
+                         f"{key} > {before} on /diagnostics")
+
+    def next_diagnostics(self) -> dict[str, str]:
+        """A diagnostics message published after this call (so it reflects what happened before it)."""
+        seen = self.diagnostics_seen
+        self.wait(lambda: self.diagnostics_seen >= seen + 2, "two fresh /diagnostics messages")
+        assert self.diagnostics is not None
+        return self.diagnostics
+
+    # -- publishing ----------------------------------------------------------------------------------
+    def wait_connected(self, streams: tuple[str, ...]) -> None:
+        self.wait(lambda: all(self.image_pubs[s].get_subscription_count() for s in streams)
+                  and all(p.get_subscription_count() for p in self.info_pubs)
+                  and self.node.count_publishers(f"{self.namespace}/matches") > 0
+                  and self.diagnostics is not None, "the node's topics and first /diagnostics")
+        self.wait(lambda: self.params.wait_for_services(timeout_sec=0.0), "the node's parameter services")
+
+    def now(self) -> int:
+        return self.node.get_clock().now().nanoseconds
+
+    def publish(self, images: dict[str, Image], K0: Optional[np.ndarray] = K, K1: Optional[np.ndarray] = K,
+                stamp_ns: Optional[int] = None) -> int:
+        """Publish camera_info (K None: not published; zeros allowed) and the given images, one stamp."""
+        stamp_ns = self.now() if stamp_ns is None else stamp_ns
+        stamp = ns_to_stamp(stamp_ns)
+        for pub, k in zip(self.info_pubs, (K0, K1)):
+            if k is not None:
+                info = CameraInfo(width=WIDTH, height=HEIGHT, k=np.asarray(k, np.float64).reshape(9).tolist())
+                info.header.stamp = stamp
+                pub.publish(info)
+        for name, msg in images.items():
+            msg.header.stamp = stamp
+            msg.header.frame_id = f"camera{name[-1]}"
+            self.image_pubs[name].publish(msg)
+        return stamp_ns
+
+    def set(self, **values: Any) -> list[Any]:
+        future = self.params.set_parameters([Parameter(name, value=v) for name, v in values.items()])
+        self.wait(future.done, f"set_parameters {values}")
+        return list(future.result().results)
+
+    def get(self, name: str) -> Any:
+        future = self.params.get_parameters([name])
+        self.wait(future.done, f"get_parameters {name}")
+        return Parameter.from_parameter_msg(ParameterMsg(name=name, value=future.result().values[0])).value
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=5)
+        self.node.destroy_node()
+
+
+def textured_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Two overlapping crops of one noise texture (a 6 px shift)."""
+    rng = np.random.default_rng(seed)
+    big = rng.integers(0, 256, (HEIGHT // 4 + 4, WIDTH // 4 + 4, 3), dtype=np.uint8).repeat(4, 0).repeat(4, 1)
+    return np.ascontiguousarray(big[:HEIGHT, :WIDTH]), np.ascontiguousarray(big[6:HEIGHT + 6, 6:WIDTH + 6])
+
+
+def rgb_images(image0: np.ndarray, image1: np.ndarray) -> dict[str, Image]:
+    return {"image0": numpy_to_image(image0, "rgb8"), "image1": numpy_to_image(image1, "rgb8")}
+
+
+def start_node(spawn: Callable[..., Any], namespace: str, *params: str) -> Any:
+    ros_args = ["-r", f"__ns:={namespace}", "-p", f"sync_queue_size:={QUEUE}",
+                "-p", "diagnostics_period:=0.2", "-p", "resize_long_side:=160", *params]
+    return spawn([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", *ros_args])
+
+
+@pytest.fixture(scope="module")
+def student(spawn, rclpy_context, lite_checkpoint):
+    namespace = f"/stfm_test_{os.getpid()}_student"
+    process = start_node(spawn, namespace, "-p", f"weights:={lite_checkpoint}", "-p", "match_threshold:=0.0",
+                         "-p", "min_inliers:=5")
+    peer = Peer(rclpy_context, namespace)
+    try:
+        peer.wait_connected(("image0", "image1"))
+    except AssertionError:
+        raise AssertionError(f"node did not come up; its log:\n{process.log()}")
+    yield peer, process
+    peer.close()
+    assert process.stop() == 0, process.log()
+
+
+@pytest.fixture(scope="module")
+def teacher(spawn, rclpy_context, lite_teacher_checkpoint):
+    namespace = f"/stfm_test_{os.getpid()}_teacher"
+    process = start_node(spawn, namespace, "-p", "mode:=teacher", "-p", f"weights:={lite_teacher_checkpoint}",
+                         "-p", "match_threshold:=0.0")
+    peer = Peer(rclpy_context, namespace)
+    try:
+        peer.wait_connected(("image0", "image1", "depth0", "depth1"))
+    except AssertionError:
+        raise AssertionError(f"node did not come up; its log:\n{process.log()}")
+    yield peer, process
+    peer.close()
+    assert process.stop() == 0, process.log()
+
+
+def test_pair_gives_matches(student):
+    peer, process = student
+    image0, image1 = textured_pair()
+    stamp = peer.publish(rgb_images(image0, image1))
+    matches = peer.wait(lambda: peer.matches.get(stamp), "matches of the pair")
+    assert matches.dtype.names == ("x0", "y0", "x1", "y1", "confidence")
+    assert len(matches) > 0
+    assert peer.match_frames[stamp] == "camera0"
+    for name, size in (("x0", WIDTH), ("y0", HEIGHT), ("x1", WIDTH), ("y1", HEIGHT)):
+        assert np.all((matches[name] >= 0) & (matches[name] < size)), name
+    assert np.all(np.diff(matches["confidence"]) <= 0)  # strongest first
+    diagnostics = peer.next_diagnostics()
+    assert int(diagnostics["processed_total"]) >= 1 and "lite_student.pt" in diagnostics["model"]
+    assert float(diagnostics["last_latency_ms"]) > 0
+
+
+def test_higher_threshold_gives_fewer_matches_on_the_next_pair(student):
+    peer, _ = student
+    image0, _ = textured_pair(seed=1)
+    image1 = image0.copy()  # identical views: many mutual nearest neighbours even with random weights
+    counts = []
+    for threshold in (0.0, 0.3):
+        assert peer.set(match_threshold=threshold)[0].successful
+        stamp = peer.publish(rgb_images(image0, image1))
+        counts.append(len(peer.wait(lambda: peer.matches.get(stamp), f"matches at threshold {threshold}")))
+    assert counts[1] < counts[0], counts
+    assert peer.set(match_threshold=0.0)[0].successful
+
+
+@pytest.mark.parametrize("name, value, words", [
+    ("window_size", 4, "window_size"),
+    ("match_threshold", 1.5, "match_threshold"),
+    ("resize_long_side", 32, "resize_long_side"),
+    ("mode", "teacher", "read-only"),
+    ("device", "tpu", "device"),
+    ("weights", "/nonexistent/model.pt", "not found"),
+])
+def test_invalid_parameters_are_rejected_with_a_reason(student, name, value, words):
+    peer, _ = student
+    before = peer.get(name)
+    (result,) = peer.set(**{name: value})
+    assert not result.successful and words in result.reason, result.reason
+    assert peer.get(name) == before
+
+
+def test_valid_window_size_is_accepted(student):
+    peer, _ = student
+    assert peer.set(window_size=7)[0].successful and peer.get("window_size") == 7
+    stamp = peer.publish(rgb_images(*textured_pair(seed=2)))
+    assert len(peer.wait(lambda: peer.matches.get(stamp), "matches with window 7")) > 0
+    assert peer.set(window_size=5)[0].successful
+
+
+def test_weights_reload_in_the_background(student, lite_checkpoint, tmp_path):
+    peer, _ = student
+    copy = tmp_path / "reloaded.pt"
+    copy.write_bytes(lite_checkpoint.read_bytes())
+    assert peer.set(weights=str(copy))[0].successful
+    peer.wait(lambda: peer.diagnostics and "reloaded.pt" in peer.diagnostics["model"], "the reloaded model")
+    stamp = peer.publish(rgb_images(*textured_pair()))
+    peer.wait(lambda: peer.matches.get(stamp) is not None, "matches from the reloaded model")
+
+
+def test_debug_image_is_drawn_while_subscribed(student):
+    peer, _ = student
+    drawn: list[Image] = []
+    subscription = peer.node.create_subscription(Image, "debug_image", drawn.append, QoSProfile(depth=5))
+    try:
+        def published_and_drawn() -> bool:  # the node draws once it has seen our subscription
+            if not drawn:
+                peer.publish(rgb_images(*textured_pair()))
+            return bool(drawn)
+
+        peer.wait(published_and_drawn, "a debug image")
+    finally:
+        peer.node.destroy_subscription(subscription)
+    assert (drawn[0].width, drawn[0].height, drawn[0].encoding) == (2 * WIDTH, HEIGHT, "rgb8")
+
+
+def test_failed_reload_keeps_the_model_and_is_counted(student, tmp_path):
+    peer, process = student
+    garbage = tmp_path / "not_a_checkpoint.pt"
+    garbage.write_bytes(b"this is not a checkpoint")
+    model = peer.next_diagnostics()["model"]
+    before = peer.count(ProblemKind.MODEL_LOAD_FAILED)
+    assert peer.set(weights=str(garbage))[0].successful  # the file exists; reading it happens later
+    peer.wait_count_above(f"problem.{ProblemKind.MODEL_LOAD_FAILED.value}", before)
+    assert peer.diagnostics["model"] == model and "not_a_checkpoint.pt" in peer.diagnostics["last_error"]
+    stamp = peer.publish(rgb_images(*textured_pair()))
+    peer.wait(lambda: peer.matches.get(stamp) is not None, "matches from the kept model")
+
+
+def test_node_without_a_model_stays_up_and_says_so(spawn, rclpy_context, tmp_path):
+    garbage = tmp_path / "broken.pt"
+    garbage.write_bytes(b"\x00" * 64)
+    namespace = f"/stfm_test_{os.getpid()}_nomodel"
+    process = start_node(spawn, namespace, "-p", f"weights:={garbage}")
+    peer = Peer(rclpy_context, namespace)
+    try:
+        peer.wait_connected(("image0", "image1"))
+        assert peer.level == DiagnosticStatus.ERROR and peer.summary.startswith("no model loaded")
+        peer.publish(rgb_images(*textured_pair()))
+        peer.wait_count_above(f"problem.{ProblemKind.MODEL_UNAVAILABLE.value}", 0)
+        assert process.alive()
+    finally:
+        peer.close()
+    assert process.stop() == 0, process.log()
+
+
+def modified(case: str) -> tuple[dict[str, Image], Optional[np.ndarray]]:
+    """A pair with one bad input, and the K to publish with it."""
+    images = rgb_images(*textured_pair(seed=3))
+    bad = images["image0"]
+    if case == "unsupported_encoding":
+        bad.encoding = "yuv422"
+    elif case == "step_too_small":
+        bad.step = WIDTH * 3 - 2
+    elif case == "data_too_short":
+        bad.data = bytes(bad.data)[: len(bad.data) // 2]
+    elif case == "zero_size":
+        bad.height, bad.width, bad.step, bad.data = 0, 0, 0, b""
+    elif case == "image_size_mismatch":
+        images["image1"] = numpy_to_image(np.zeros((96, 128, 3), np.uint8) + 90, "rgb8")
+    return images, np.zeros((3, 3)) if case == "camera_info_missing" else K
+
+
+@pytest.mark.parametrize("kind, still_matches", [
+    (ProblemKind.UNSUPPORTED_ENCODING, False),
+    (ProblemKind.STEP_TOO_SMALL, False),
+    (ProblemKind.DATA_TOO_SHORT, False),
+    (ProblemKind.ZERO_SIZE, False),
+    (ProblemKind.IMAGE_SIZE_MISMATCH, True),  # allowed: matched anyway
+    (ProblemKind.CAMERA_INFO_MISSING, True),  # all-zero K: matches, but no pose
+])
+def test_bad_input_is_survived_and_counted(student, kind, still_matches):
+    peer, process = student
+    before = peer.count(kind)
+    images, k = modified(kind.value)
+    stamp = peer.publish(images, K0=k, K1=k)
+    peer.wait_count_above(f"problem.{kind.value}", before)
+    if still_matches:
+        peer.wait(lambda: peer.matches.get(stamp) is not None, "matches of the pair")
+    if kind is ProblemKind.CAMERA_INFO_MISSING:
+        assert stamp not in peer.poses
+    # Alive and well: the next good pair is matched.
+    good = peer.publish(rgb_images(*textured_pair()))
+    peer.wait(lambda: peer.matches.get(good) is not None, "matches of a good pair after the bad one")
+    assert process.alive()
+
+
+def test_flood_is_dropped_and_counted(student):
+    peer, process = student
+    dropped = int(peer.next_diagnostics()["dropped_total"])
+    image0, image1 = textured_pair()
+    start = peer.now()
+    for i in range(60):  # far faster than it matches: ~1 ms apart, a pair takes tens of ms
+        peer.publish(rgb_images(image0, image1), stamp_ns=start + i * 1_000_000)
+    peer.wait_count_above("dropped_total", dropped)
+    assert peer.next_diagnostics()["problem.dropped"] != "0"
+    good = peer.publish(rgb_images(image0, image1))
+    peer.wait(lambda: peer.matches.get(good) is not None, "matches after the flood")
+    assert process.alive()
+
+
+def teacher_images(depth0: Image, depth1: Image) -> dict[str, Image]:
+    return {**rgb_images(*textured_pair(seed=4)), "depth0": depth0, "depth1": depth1}
+
+
+def depth_msg(values: np.ndarray, encoding: str = "32FC1") -> Image:
+    return numpy_to_image(values, encoding)
+
+
+def test_teacher_matches_carry_depth_and_nonfinite_depth_is_counted(teacher):
+    peer, process = teacher
+    depth = np.full((HEIGHT, WIDTH), 2.0, np.float32)
+    depth[:, :40] = np.nan
+    depth[:10] = np.inf
+    before = peer.count(ProblemKind.DEPTH_NONFINITE)
+    mm = depth_msg(np.full((HEIGHT, WIDTH), 1500, np.uint16), "16UC1")
+    stamp = peer.publish(teacher_images(depth_msg(depth), mm), K0=None, K1=None)
+    matches = peer.wait(lambda: peer.matches.get(stamp), "teacher matches")
+    assert matches.dtype.names[-1] == "depth0"
+    x0, y0 = np.round(matches["x0"]).astype(int), np.round(matches["y0"]).astype(int)
+    inside = (x0 >= 0) & (x0 < WIDTH) & (y0 >= 0) & (y0 < HEIGHT)
+    expected = depth[y0[inside], x0[inside]]
+    np.testing.assert_array_equal(matches["depth0"][inside], np.where(np.isfinite(expected), expected, 0))
+    peer.wait_count_above(f"problem.{ProblemKind.DEPTH_NONFINITE.value}", before)
+    # camera_info was never published to this node: matches came, the pose was skipped and counted.
+    assert peer.next_diagnostics()[f"problem.{ProblemKind.CAMERA_INFO_MISSING.value}"] != "0"
+    assert stamp not in peer.poses and process.alive()
+
+
+def test_teacher_depth_size_mismatch_is_counted(teacher):
+    peer, process = teacher
+    before = peer.count(ProblemKind.DEPTH_SIZE_MISMATCH)
+    small = depth_msg(np.full((HEIGHT // 2, WIDTH // 2), 2.0, np.float32))
+    stamp = peer.publish(teacher_images(small, depth_msg(np.full((HEIGHT, WIDTH), 2.0, np.float32))))
+    peer.wait_count_above(f"problem.{ProblemKind.DEPTH_SIZE_MISMATCH.value}", before)
+    assert stamp not in peer.matches and process.alive()
+
+
+def test_teacher_without_depth_is_counted(teacher):
+    peer, process = teacher
+    before = peer.count(ProblemKind.DEPTH_MISSING)
+    for _ in range(QUEUE + 2):  # images only: they leave the sync queue without depth partners
+        peer.publish(rgb_images(*textured_pair(seed=5)))
+    peer.wait_count_above(f"problem.{ProblemKind.DEPTH_MISSING.value}", before)
+    depth = depth_msg(np.full((HEIGHT, WIDTH), 2.0, np.float32))
+    stamp = peer.publish(teacher_images(depth, depth_msg(np.full((HEIGHT, WIDTH), 2.0, np.float32))))
+    peer.wait(lambda: peer.matches.get(stamp) is not None, "matches once depth is back")
+    assert process.alive()
+
+
+def embedded_student_missing() -> Optional[str]:
+    try:
+        Matcher.from_pretrained()
+    except MissingWeightsError as exc:
+        return str(exc)
+    return None
+
+
+# Stated accuracy on the rendered room pair (8 deg yaw, 3 deg pitch: 8.5 deg in all; 0.3 m mostly
+# sideways). Identity would be 8.5 deg off, so the bound says the matches carry the geometry.
+MAX_ROTATION_ERROR_DEG = 2.0
+MAX_TRANSLATION_DIRECTION_ERROR_DEG = 10.0
+
+
+@pytest.mark.skipif(embedded_student_missing() is not None,
+                    reason=f"embedded student weights not trained yet: {embedded_student_missing()}")
+def test_rendered_pair_with_known_pose(spawn, rclpy_context, rendered_pair):
+    namespace = f"/stfm_test_{os.getpid()}_accuracy"
+    process = spawn([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-r", f"__ns:={namespace}",
+                     "-p", "diagnostics_period:=0.2"])
+    peer = Peer(rclpy_context, namespace)
+    try:
+        peer.wait_connected(("image0", "image1"))
+        pair = rendered_pair
+        images = {"image0": numpy_to_image(pair.image0, "rgb8"), "image1": numpy_to_image(pair.image1, "rgb8")}
+        # A first pair makes sure camera_info (its own topic, no ordering with the images) has arrived.
+        first = peer.publish(images, K0=pair.K, K1=pair.K)
+        peer.wait(lambda: peer.matches.get(first), "matches of the first rendered pair")
+        stamp = peer.publish(images, K0=pair.K, K1=pair.K)
+        matches = peer.wait(lambda: peer.matches.get(stamp), "matches of the rendered pair")
+        pose = peer.wait(lambda: peer.poses.get(stamp), "relative_pose of the rendered pair")
+    finally:
+        peer.close()
+    assert len(matches) >= 100
+    R_1in0, t_1in0, covariance = msg_to_pose(pose)
+    T_1in0 = se3_inverse(pair.T_0to1)
+    assert rotation_angle_deg(R_1in0.T @ T_1in0[:3, :3]) <= MAX_ROTATION_ERROR_DEG
+    assert angle_between_deg(t_1in0, T_1in0[:3, 3]) <= MAX_TRANSLATION_DIRECTION_ERROR_DEG
+    assert np.isclose(np.linalg.norm(t_1in0), 1.0) and covariance[0, 0] == UNKNOWN_SCALE_VARIANCE
+    assert process.stop() == 0, process.log()
