@@ -231,11 +231,12 @@ def report(obs: Observations, args: argparse.Namespace, weights_text: str, exit_
         overhead = stages["decode"] + stages["pose"] + stages["publish"]
         print("  per pair (ms)        " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
         print(f"  node overhead        {overhead:.2f} ms a pair beyond the model call of {stages['model']:.1f} ms "
-              f"(decode + pose + build/publish; pose alone {stages['pose']:.2f}); "
+              f"(decode + pose + build/publish; pose alone {stages['pose']:.2f}, after the matches are out); "
               f"without pose {stages['decode'] + stages['publish']:.2f} ms")
         if steady.size:
-            rest = steady.mean() - stages["model"] - stages["wait"] - overhead
-            print(f"  transport + callbacks ~{rest:.1f} ms (mean latency - wait - model - overhead)")
+            # The node publishes the matches right after the model, before the pose.
+            rest = steady.mean() - stages["wait"] - stages["decode"] - stages["model"]
+            print(f"  transport + matches message ~{rest:.1f} ms (mean latency - wait - decode - model)")
     print(f"  node RSS             start {rss[0, 1]:.0f} MB, end {rss[-1, 1]:.0f} MB, max {rss[:, 1].max():.0f} MB, "
           f"second-half slope {slope:+.2f} MB/min")
     plot(latency, rss, obs.diagnostics, args.plot)

@@ -179,22 +179,25 @@ def estimate_pose_pnp(
         return None
     rays = np.concatenate([normalize_keypoints(k0[valid], K0), np.ones((valid.sum(), 1))], axis=1)
     points3d = rays * z[valid, None]
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        points3d,
-        k1[valid],
-        np.asarray(K1, dtype=np.float64),
-        None,
-        iterationsCount=max_iterations,
-        reprojectionError=float(thresh_px),
-        confidence=float(confidence),
-        flags=cv2.SOLVEPNP_EPNP,
-    )
-    if not ok or inl is None or len(inl) < 4:
+    K1 = np.asarray(K1, dtype=np.float64)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            points3d,
+            k1[valid],
+            K1,
+            None,
+            iterationsCount=max_iterations,
+            reprojectionError=float(thresh_px),
+            confidence=float(confidence),
+            flags=cv2.SOLVEPNP_EPNP,
+        )
+        if not ok or inl is None or len(inl) < 4:
+            return None
+        # Refine on the inliers (EPnP minimal solutions are noisy).
+        inl = inl.ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(points3d[inl], k1[valid][inl], K1, None, rvec, tvec)
+    except cv2.error:  # degenerate configurations (e.g. all points on a line) raise in OpenCV
         return None
-    # Refine on the inliers (EPnP minimal solutions are noisy).
-    inl = inl.ravel()
-    rvec, tvec = cv2.solvePnPRefineLM(points3d[inl], k1[valid][inl], np.asarray(K1, np.float64),
-                                      None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
     inliers = np.zeros(len(k0), dtype=bool)
     inliers[np.flatnonzero(valid)[inl]] = True

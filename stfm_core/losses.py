@@ -191,11 +191,16 @@ def attentive_loss(
     student's coarse matches; expec_f_gt: (M, 2) GT (selects the correct matches, see
     ``correct_fine_mask``).
 
-    Mean over correct matches of ||mu_s - mu_t||^2 / (2 sigma_t^2), with mu_t and sigma_t
-    DETACHED (teacher frozen; only the student's mean is pulled), sigma_t = teacher std (sum of the
-    two per-axis stds, LoFTR's definition) clamped to >= 1e-3: a very peaked teacher heatmap has a
-    std near 1e-5 which would give weights ~1e9 and let a single match dominate the batch.
-    Certain teacher predictions (small sigma_t) get the large weights, as the paper states.
+    Mean over correct matches of w * ||mu_s - mu_t||^2 / 2 with w proportional to 1 / sigma_t^2,
+    mu_t and sigma_t DETACHED (teacher frozen; only the student's mean is pulled), sigma_t = teacher
+    std (sum of the two per-axis stds, LoFTR's definition) clamped to >= 1e-3. Certain teacher
+    predictions (small sigma_t) get the large weights, as the paper states.
+
+    The weights are normalised to mean 1 over the batch, as LoFTR's fine loss normalises its inverse
+    std: sigma in window units is often ~1e-2 for a trained teacher, and the raw 1 / (2 sigma^2) of eq. 7
+    then made this term ~1e4 times the others (measured: 6.4e4 at the start of distillation), so that
+    lambda_3 = 0.25 lost its meaning and the gradient clip swallowed every other loss. The relative
+    attention between matches, which is what the paper motivates, is unchanged.
 
     The released code computes ``(std1**2 + tmp) / 2. * std2**2``, which by Python precedence is
     ((sigma_s^2 + dmu^2) / 2) * sigma_t^2: with stds detached its gradient is an l2 pull weighted UP
@@ -209,7 +214,9 @@ def attentive_loss(
     mu_s = expec_f_student[correct, :2]
     mu_t = expec_f_teacher[correct, :2].detach()
     sigma_t = expec_f_teacher[correct, 2].detach().clamp_min(1e-3)
-    return ((mu_s - mu_t).pow(2).sum(-1) / (2.0 * sigma_t.pow(2))).mean()
+    inverse_var = sigma_t.pow(-2)
+    weight = inverse_var / inverse_var.mean()
+    return (weight * (mu_s - mu_t).pow(2).sum(-1) / 2.0).mean()
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import rclpy
 import torch
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
@@ -47,6 +48,7 @@ from .pipeline import MatchingPipeline, PairMessages
 from .problems import InputProblem, ProblemKind
 from .sync import ApproximateTimeSync, LatestSlot
 
+RCLError = rclpy_implementation.RCLError
 NODE_NAME = "matcher_node"
 STUDENT_STREAMS = ("image0", "image1")
 TEACHER_STREAMS = ("image0", "image1", "depth0", "depth1")
@@ -136,17 +138,18 @@ class MatcherNode(Node):
         config = self._config
         pipeline.settings = config.pipeline
         try:
-            result = pipeline.process(pair)
+            matched = pipeline.match(pair)
         except InputProblem as exc:
             self._report(exc.kind, str(exc))
             return
-        self._matches_pub.publish(matches_msg(result))
+        self._matches_pub.publish(matches_msg(matched))  # before the pose: RANSAC may take a while
+        latency_s = (self.get_clock().now().nanoseconds - matched.stamp_ns) * 1e-9
+        result = pipeline.estimate(matched)
         pose = relative_pose_msg(result)
         if pose is not None:
             self._pose_pub.publish(pose)
         if config.publish_debug_image and self._debug_pub.get_subscription_count() > 0:
             self._debug_pub.publish(debug_image_msg(result))
-        latency_s = (self.get_clock().now().nanoseconds - result.stamp_ns) * 1e-9
         published = time.perf_counter()
         for problem in result.problems:
             self._report(problem.kind, problem.message)
@@ -272,6 +275,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        # rclpy's deferred signal handler shuts the context down asynchronously; an executor that
+        # builds its next wait set in that moment raises this instead (ros2/ros2cli#854).
+        if rclpy.ok():
+            raise
     except InputError as exc:  # a bad parameter value at start
         print(f"{NODE_NAME}: {exc}", file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ Topic contract:
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Union
 
 import cv2
 import numpy as np
@@ -24,7 +24,7 @@ from sensor_msgs.msg import Image, PointCloud2
 
 from .conversions import make_header, numpy_to_image, pose_to_msg, structured_to_pointcloud2
 from .monitor import STAGES, MonitorSnapshot
-from .pipeline import PairResult
+from .pipeline import MatchedPair, PairResult
 from .problems import ProblemKind
 
 # Problems that describe the input but leave the output complete; they do not raise the level.
@@ -32,8 +32,8 @@ NOTICE_KINDS = frozenset({ProblemKind.IMAGE_SIZE_MISMATCH, ProblemKind.DEPTH_NON
 MAX_DRAWN_MATCHES = 300
 
 
-def matches_msg(result: PairResult) -> PointCloud2:
-    return structured_to_pointcloud2(result.matches, make_header(result.stamp_ns, result.frame_id))
+def matches_msg(matched: Union[MatchedPair, PairResult]) -> PointCloud2:
+    return structured_to_pointcloud2(matched.matches, make_header(matched.stamp_ns, matched.frame_id))
 
 
 def relative_pose_msg(result: PairResult) -> Optional[PoseWithCovarianceStamped]:

@@ -22,8 +22,8 @@ STAGES = ("wait", "decode", "model", "pose", "publish")
 @dataclass(frozen=True)
 class PairStats:
     """What one processed pair cost, in seconds: ``wait`` in the latest-only slot, then the
-    pipeline's decode / model / pose stages and building + publishing the outputs. latency_s =
-    publish time - header stamp of image0 (end to end, including transport and waiting)."""
+    pipeline's decode / model / pose stages and building + publishing all outputs. latency_s =
+    time the matches were published - header stamp of image0 (including transport and waiting)."""
 
     latency_s: float
     wait_s: float

@@ -116,6 +116,34 @@ class PoseEstimate:
 
 
 @dataclass
+class MatchedPair:
+    """A decoded pair and its matches, before the pose.
+
+    matches: (N,) structured array of match_dtype: float32 x0 y0 x1 y1 confidence (pixels of the
+    images as given; + depth0 in metres at (x0, y0), 0 = invalid, in teacher mode), strongest first.
+    """
+
+    decoded: DecodedPair
+    matches: np.ndarray
+    decode_s: float
+    match_s: float
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.decoded.stamp_ns
+
+    @property
+    def frame_id(self) -> str:
+        return self.decoded.frame_id
+
+    @property
+    def keypoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) float64 pixels in image0 and image1."""
+        m = self.matches
+        return np.stack([m["x0"], m["y0"]], 1).astype(np.float64), np.stack([m["x1"], m["y1"]], 1).astype(np.float64)
+
+
+@dataclass
 class Timings:
     """Seconds spent in each stage of one pair."""
 
@@ -130,26 +158,39 @@ class Timings:
 
 @dataclass
 class PairResult:
-    """Everything the pipeline found for one pair.
+    """Everything the pipeline found for one pair: the matches and the pose.
 
-    matches: (N,) structured array of match_dtype(metric): float32 x0 y0 x1 y1 confidence (pixels of
-    the images as given; + depth0 in metres at (x0, y0), 0 = invalid, in teacher mode), strongest first.
-    pose: None when skipped, and then pose_skipped_reason says why. inliers: (N,) bool or None.
+    pose: None when skipped, and then pose_skipped_reason says why. inliers: (N,) bool over the
+    matches, or None. problems: what was wrong with the pair without stopping it.
     """
 
-    stamp_ns: int
-    frame_id: str
-    matches: np.ndarray
+    matched: MatchedPair
     pose: Optional[PoseEstimate]
     pose_skipped_reason: Optional[str]
     inliers: Optional[np.ndarray]
     problems: list[Problem]
     timings: Timings
-    decoded: DecodedPair
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.matched.stamp_ns
+
+    @property
+    def frame_id(self) -> str:
+        return self.matched.frame_id
+
+    @property
+    def matches(self) -> np.ndarray:
+        return self.matched.matches
+
+    @property
+    def decoded(self) -> DecodedPair:
+        return self.matched.decoded
 
 
 class MatchingPipeline:
-    """decode -> match -> pose for one pair at a time.
+    """decode -> match -> pose for one pair at a time: ``process`` = ``estimate(match(inputs))``;
+    the node calls the two halves so that it can publish the matches before the pose is done.
 
     ``matcher`` and ``settings`` may be replaced between calls (each call reads them once), so
     a node can swap weights or change thresholds from another thread without locks.
@@ -161,11 +202,15 @@ class MatchingPipeline:
 
     def process(self, inputs: PairMessages) -> PairResult:
         """Run one pair. Raises InputProblem when the pair cannot be matched at all."""
-        matcher, settings = self.matcher, self.settings
+        return self.estimate(self.match(inputs))
+
+    def match(self, inputs: PairMessages) -> MatchedPair:
+        """Decode and match. Raises InputProblem when the pair cannot be matched at all."""
+        matcher = self.matcher
         t0 = time.perf_counter()
         decoded = decode_pair(inputs, need_depth=matcher.is_teacher)
         t1 = time.perf_counter()
-        settings.apply_to(matcher)
+        self.settings.apply_to(matcher)
         try:
             result = matcher.match(decoded.image0, decoded.image1, decoded.depth0, decoded.depth1)
         except InputError as exc:
@@ -175,21 +220,23 @@ class MatchingPipeline:
         matches["x0"], matches["y0"] = result.keypoints0[:, 0], result.keypoints0[:, 1]
         matches["x1"], matches["y1"] = result.keypoints1[:, 0], result.keypoints1[:, 1]
         matches["confidence"] = result.confidence
-        if matcher.is_teacher:
+        if decoded.depth0 is not None:
             matches["depth0"] = sample_depth(decoded.depth0, result.keypoints0)
-        pose, pose_problem = estimate_pose(result.keypoints0, result.keypoints1, decoded, settings)
-        t3 = time.perf_counter()
-        problems = decoded.problems + ([pose_problem] if pose_problem is not None else [])
+        return MatchedPair(decoded=decoded, matches=matches, decode_s=t1 - t0, match_s=t2 - t1)
+
+    def estimate(self, matched: MatchedPair) -> PairResult:
+        """Add the relative pose (or the reason there is none)."""
+        t0 = time.perf_counter()
+        kpts0, kpts1 = matched.keypoints
+        pose, pose_problem = estimate_pose(kpts0, kpts1, matched.decoded, self.settings)
+        pose_s = time.perf_counter() - t0
         return PairResult(
-            stamp_ns=decoded.stamp_ns,
-            frame_id=decoded.frame_id,
-            matches=matches,
+            matched=matched,
             pose=pose,
             pose_skipped_reason=None if pose_problem is None else pose_problem.message,
             inliers=None if pose is None else pose.relative.inliers,
-            problems=problems,
-            timings=Timings(decode_s=t1 - t0, match_s=t2 - t1, pose_s=t3 - t2),
-            decoded=decoded,
+            problems=matched.decoded.problems + ([pose_problem] if pose_problem is not None else []),
+            timings=Timings(decode_s=matched.decode_s, match_s=matched.match_s, pose_s=pose_s),
         )
 
 

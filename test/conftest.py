@@ -1,4 +1,5 @@
-"""Shared test fixtures: an isolated ROS 2 domain, an rclpy context, tiny checkpoints, node processes."""
+"""Shared test fixtures: an isolated ROS 2 domain, an rclpy context, tiny checkpoints, processes, a
+rendered pair with known pose."""
 
 from __future__ import annotations
 
@@ -10,8 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-import cv2
-import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -101,65 +100,37 @@ def spawn(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., Pr
         process.stop()
 
 
-@dataclass
-class RenderedPair:
-    """Two views of a textured room corner. image: (H, W, 3) uint8 RGB; depth: (H, W) float32 m;
-    K: (3, 3); T_0to1: (4, 4) with X1 = R X0 + t (the project's convention)."""
+@pytest.fixture(scope="session")
+def rendered_pair():
+    """A held-out synthetic RGB-D pair (320x240) with known pose: 11.5 deg of rotation, 0.2 m
+    sideways. Validation seeds are never used for training."""
+    from stfm_core.data.synthetic import VALIDATION_SEEDS, SyntheticScenes
 
-    image0: np.ndarray
-    image1: np.ndarray
-    depth0: np.ndarray
-    depth1: np.ndarray
-    K: np.ndarray
-    T_0to1: np.ndarray
+    return SyntheticScenes(size=(320, 240)).render_pair(VALIDATION_SEEDS[2])
 
 
-# Planes n . X = d in camera-0 coordinates (x right, y down, z forward): back wall, floor,
-# ceiling, side walls. Several orientations and depths keep the essential matrix well posed.
-_PLANES = ((2, 4.0), (1, 1.0), (1, -1.2), (0, -1.8), (0, 1.8))
+@dataclass(frozen=True)
+class PoseBounds:
+    """The stated accuracy of the embedded student on ``rendered_pair`` (degrees)."""
 
-
-def render_pair(width: int = 320, height: int = 240, seed: int = 0) -> RenderedPair:
-    """Ray-cast both views of the room; each wall carries its own multi-scale noise texture."""
-    rng = np.random.default_rng(seed)
-    textures = []
-    for _ in _PLANES:
-        texture = sum(cv2.resize(rng.random((cells, cells, 3)), (512, 512), interpolation=cv2.INTER_CUBIC) / cells ** 0.5
-                      for cells in (8, 32, 128, 512))
-        texture -= texture.min()
-        textures.append((255 * texture / texture.max()).astype(np.float32))
-    K = np.array([[0.8 * width, 0, (width - 1) / 2], [0, 0.8 * width, (height - 1) / 2], [0, 0, 1]])
-    yaw, pitch = np.deg2rad(8.0), np.deg2rad(3.0)
-    Ry = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
-    Rx = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]])
-    T_0to1 = np.eye(4)
-    T_0to1[:3, :3], T_0to1[:3, 3] = Ry @ Rx, [-0.3, 0.03, 0.05]
-
-    def view(T_cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, v = np.meshgrid(np.arange(width), np.arange(height))
-        rays_cam = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1
-        R, t = T_cam_from_world[:3, :3], T_cam_from_world[:3, 3]
-        origin, rays = -R.T @ t, rays_cam @ R  # world-frame ray directions (R^T r for each r)
-        depth = np.full((height, width), np.inf)
-        image = np.zeros((height, width, 3), np.float32)
-        for (axis, d), texture in zip(_PLANES, textures):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (d - origin[axis]) / rays[..., axis]
-            hit = (s > 0) & (s < depth)
-            point = origin + rays * s[..., None]
-            uv = np.delete(point, axis, axis=-1) * 120.0 % 512  # 120 texels a metre, tiled
-            colour = cv2.remap(texture, uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32),
-                               cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            depth = np.where(hit, s, depth)
-            image[hit] = colour[hit]
-        return image.clip(0, 255).astype(np.uint8), depth.astype(np.float32)
-
-    image0, depth0 = view(np.eye(4))
-    image1, depth1 = view(T_0to1)
-    return RenderedPair(image0, image1, depth0, depth1, K, T_0to1)
+    rotation_deg: float
+    translation_direction_deg: float
 
 
 @pytest.fixture(scope="session")
-def rendered_pair() -> RenderedPair:
-    """The room corner at 320x240 with a known pose."""
-    return render_pair(320, 240)
+def stated_pose_error() -> PoseBounds:
+    # rendered_pair rotates 11.5 deg, so the identity would be 11.5 deg off: within 5 deg says
+    # the matches carry the geometry.
+    return PoseBounds(rotation_deg=5.0, translation_direction_deg=15.0)
+
+
+@pytest.fixture(scope="session")
+def embedded_student():
+    """The embedded student Matcher; the test is skipped only while its weights do not exist."""
+    from stfm_core import Matcher
+    from stfm_core.errors import MissingWeightsError
+
+    try:
+        return Matcher.from_pretrained()
+    except MissingWeightsError as exc:
+        pytest.skip(f"embedded student weights not trained yet: {exc}")

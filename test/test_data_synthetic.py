@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stfm_core.data.sample import PairBatch, RGBDPair, collate_pairs
-from stfm_core.data.sequence import render_sequence
+from stfm_core.data.sequence import StereoFrame, render_sequence
 from stfm_core.data.synthetic import (
     TRAIN_SEEDS,
     VALIDATION_SEEDS,
@@ -260,11 +260,11 @@ def test_dataset_in_dataloader_workers_matches_direct_rendering() -> None:
 
 
 @pytest.fixture(scope="module")
-def exact_sequence():
+def exact_sequence() -> list[StereoFrame]:
     return render_sequence(4, 6, size=(160, 120), stereo_baseline=0.1, config=EXACT)
 
 
-def test_sequence_is_smooth_and_stereo_rig_is_fixed(exact_sequence) -> None:
+def test_sequence_is_smooth_and_stereo_rig_is_fixed(exact_sequence: list[StereoFrame]) -> None:
     frames = exact_sequence
     assert len(frames) == 6
     assert [f.stamp_s for f in frames] == pytest.approx([i / 30.0 for i in range(6)])
@@ -281,7 +281,7 @@ def test_sequence_is_smooth_and_stereo_rig_is_fixed(exact_sequence) -> None:
         assert frame.right_depth.shape == (120, 160) and frame.right_depth.dtype == np.float32
 
 
-def test_sequence_poses_agree_with_its_depth(exact_sequence) -> None:
+def test_sequence_poses_agree_with_its_depth(exact_sequence: list[StereoFrame]) -> None:
     frames = exact_sequence
     checks = [(frames[0].left_depth, frames[0].right_depth, se3_inverse(frames[0].T_left_right),
                frames[0].left, frames[0].right)]

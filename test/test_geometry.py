@@ -168,3 +168,11 @@ def test_first_occurrences() -> None:
     pts = np.array([[1.0, 2.0], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0]])
     assert G.first_occurrences(pts).tolist() == [True, True, False, True]
     assert G.first_occurrences(np.zeros((0, 2))).shape == (0,)
+
+
+def test_pnp_degenerate_points_give_none() -> None:
+    depth0 = np.full((480, 640), 2.0, np.float32)
+    line = np.stack([np.linspace(100, 500, 20), np.full(20, 240.0)], axis=1)  # collinear on a plane
+    assert G.estimate_pose_pnp(line, line + 1.0, depth0, K, K) is None
+    same = np.repeat([[320.0, 240.0]], 20, axis=0)  # 20 copies of one point
+    assert G.estimate_pose_pnp(same, same, depth0, K, K) is None

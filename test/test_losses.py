@@ -234,16 +234,21 @@ ATT_GT = [[0.1, 0.1], [0.5, 0.6], [2.0, 0.0]]  # third not correct
 
 
 def test_attentive_by_hand() -> None:
-    # row 0: (0.1^2 + 0.2^2) / (2 * 0.5^2) = 0.05 / 0.5 = 0.1
-    # row 1: (0.1^2 + 0.2^2) / (2 * 0.4^2) = 0.05 / 0.32 = 0.15625
-    close(attentive_loss(t(STUDENT_F), t(TEACHER_F), t(ATT_GT)), (0.1 + 0.15625) / 2)
+    # row 0: |dmu|^2 = 0.1^2 + 0.2^2 = 0.05, sigma_t = 0.5 -> 1/sigma^2 = 4
+    # row 1: |dmu|^2 = 0.1^2 + 0.2^2 = 0.05, sigma_t = 0.4 -> 1/sigma^2 = 6.25; mean 5.125
+    teacher = [row[:] for row in TEACHER_F]
+    teacher[1][:2] = [0.8, 0.9]  # row 1: |dmu|^2 = 0.3^2 + 0.4^2 = 0.25
+    w0, w1 = 4 / 5.125, 6.25 / 5.125
+    close(attentive_loss(t(STUDENT_F), t(teacher), t(ATT_GT)), (w0 * 0.05 / 2 + w1 * 0.25 / 2) / 2)
 
 
 def test_attentive_clamps_teacher_std() -> None:
     teacher = [row[:] for row in TEACHER_F]
-    teacher[1][2] = 1e-5  # a very peaked teacher heatmap
-    # row 1 uses sigma_t = 1e-3: 0.05 / (2 * 1e-6) = 25000
-    close(attentive_loss(t(STUDENT_F), t(teacher), t(ATT_GT)), (0.1 + 25000.0) / 2)
+    teacher[1][2] = 1e-5  # a very peaked teacher heatmap counts as sigma_t = 1e-3
+    teacher[1][:2] = [0.8, 0.9]
+    inv = [4.0, 1e6]
+    mean = sum(inv) / 2
+    close(attentive_loss(t(STUDENT_F), t(teacher), t(ATT_GT)), (inv[0] / mean * 0.05 / 2 + inv[1] / mean * 0.25 / 2) / 2)
 
 
 def test_attentive_gradient_routing() -> None:
@@ -252,8 +257,8 @@ def test_attentive_gradient_routing() -> None:
     assert teacher.grad is None
     assert (student.grad[:, 2] == 0).all()  # the student's std is not in the loss
     assert (student.grad[2] == 0).all()  # not a correct match
-    # d/d mu_s = (mu_s - mu_t) / sigma_t^2 / n_correct: row 0 -> (-0.1, 0.2) / 0.25 / 2
-    torch.testing.assert_close(student.grad[0, :2], t([-0.2, 0.4]))
+    # d/d mu_s = w (mu_s - mu_t) / n_correct, w0 = 4 / 5.125: row 0 -> w0 * (-0.1, 0.2) / 2
+    torch.testing.assert_close(student.grad[0, :2], t([-0.1, 0.2]) * (4 / 5.125) / 2)
 
 
 def test_attentive_zero_cases() -> None:

@@ -60,6 +60,7 @@ def sourced(install: Path, monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
     site_packages = next((install / "stfm_ros" / "lib").glob("python3*/site-packages"))
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(install / "stfm_ros"))
     monkeypatch.setenv("PYTHONPATH", str(site_packages))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # not setup.bash's doing: two shared cores
     return dict(os.environ)
 
 
@@ -86,10 +87,13 @@ def test_ros2_run_starts_matcher_node_and_it_stops_cleanly(
     namespace = f"/stfm_pkg_test_{os.getpid()}"
     listener = rclpy.create_node("stfm_pkg_listener", context=rclpy_context)
     statuses: list[dict[str, str]] = []
-    listener.create_subscription(
-        DiagnosticArray, "/diagnostics",
-        lambda msg: statuses.append(v) if (v := diagnostic_values(msg, f"{namespace}/matcher_node: matching")) else None,
-        10)
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        values = diagnostic_values(msg, f"{namespace}/matcher_node: matching")
+        if values is not None:
+            statuses.append(values)
+
+    listener.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
     executor = SingleThreadedExecutor(context=rclpy_context)
     executor.add_node(listener)
     for sig in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C and `kill` / launch shutdown

@@ -10,15 +10,16 @@ import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 
 from stfm_core import Matcher
-from stfm_core.errors import InputError, MissingWeightsError
+from stfm_core.errors import InputError
 from stfm_core.geometry import angle_between_deg, relative_pose_error, rotation_angle_deg, se3_inverse
-from stfm_ros.conversions import msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
+from stfm_ros.conversions import match_dtype, msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
 from stfm_ros.messages import debug_image_msg, diagnostic_values, diagnostics_msg, matches_msg, relative_pose_msg
 from stfm_ros.monitor import Monitor, PairStats
 from stfm_ros.parameters import SPECS, node_config
 from stfm_ros.pipeline import (
     UNKNOWN_SCALE_VARIANCE,
     DecodedPair,
+    MatchedPair,
     MatchingPipeline,
     PairMessages,
     PairResult,
@@ -59,7 +60,7 @@ def messages(pair, depth: bool = False, K: bool = True, **replace) -> PairMessag
     images = [numpy_to_image(pair.image0, "rgb8", STAMP, "cam0"), numpy_to_image(pair.image1, "rgb8")]
     fields = dict(
         image0=images[0], image1=images[1],
-        camera_info0=info(pair.K) if K else None, camera_info1=info(pair.K) if K else None,
+        camera_info0=info(pair.K0) if K else None, camera_info1=info(pair.K1) if K else None,
         depth0=numpy_to_image(pair.depth0, "32FC1") if depth else None,
         depth1=numpy_to_image((pair.depth1 * 1000).astype(np.uint16), "16UC1") if depth else None,
     )
@@ -141,10 +142,11 @@ def true_matches(pair, count: int = 400, seed: int = 0, noise_px: float = 0.3):
     h, w = pair.depth0.shape
     u, v = rng.integers(0, w, count), rng.integers(0, h, count)
     z = pair.depth0[v, u]
-    X0 = np.stack([(u - pair.K[0, 2]) / pair.K[0, 0] * z, (v - pair.K[1, 2]) / pair.K[1, 1] * z, z], 1)
+    K0, K1 = pair.K0, pair.K1
+    X0 = np.stack([(u - K0[0, 2]) / K0[0, 0] * z, (v - K0[1, 2]) / K0[1, 1] * z, z], 1)
     X1 = X0 @ pair.T_0to1[:3, :3].T + pair.T_0to1[:3, 3]
-    uv1 = X1[:, :2] / X1[:, 2:] * pair.K[[0, 1], [0, 1]] + pair.K[:2, 2]
-    keep = (uv1[:, 0] >= 0) & (uv1[:, 0] < w - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] < h - 1)
+    uv1 = X1[:, :2] / X1[:, 2:] * K1[[0, 1], [0, 1]] + K1[:2, 2]
+    keep = (z > 0) & (uv1[:, 0] >= 0) & (uv1[:, 0] < w - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] < h - 1)
     k0 = np.stack([u, v], 1)[keep].astype(np.float64)
     return k0, uv1[keep] + rng.normal(0, noise_px, (keep.sum(), 2))
 
@@ -155,12 +157,12 @@ def test_pose_stage_and_published_convention(rendered_pair, metric):
     pose of camera 1 in camera 0's frame."""
     k0, k1 = true_matches(rendered_pair)
     decoded = DecodedPair(STAMP, "cam0", rendered_pair.image0, rendered_pair.image1,
-                          rendered_pair.depth0 if metric else None, None, rendered_pair.K, rendered_pair.K)
+                          rendered_pair.depth0 if metric else None, None, rendered_pair.K0, rendered_pair.K1)
     pose, problem = estimate_pose(k0, k1, decoded, PipelineSettings())
     assert problem is None and pose is not None and pose.metric is metric
     R_gt, t_gt = rendered_pair.T_0to1[:3, :3], rendered_pair.T_0to1[:3, 3]
     err_R, err_t = relative_pose_error(pose.relative.R, pose.relative.t, R_gt, t_gt)
-    assert err_R < 2.0 and err_t < 10.0  # a wrong convention would be off by ~17 deg (2 x 8.5)
+    assert err_R < 2.0 and err_t < 10.0  # a wrong convention would be off by 23 deg (2 x 11.5)
     if metric:
         np.testing.assert_allclose(pose.relative.t, t_gt, atol=0.02)
         assert pose.covariance[0, 0] < 1e-3
@@ -169,7 +171,8 @@ def test_pose_stage_and_published_convention(rendered_pair, metric):
         assert pose.covariance[0, 0] == UNKNOWN_SCALE_VARIANCE
     assert 0 < pose.covariance[3, 3] < 1e-4
 
-    result = PairResult(STAMP, "cam0", np.zeros(0), pose, None, pose.relative.inliers, [], Timings(), decoded)
+    matched = MatchedPair(decoded, np.zeros(0, match_dtype(with_depth=metric)), decode_s=0.0, match_s=0.0)
+    result = PairResult(matched, pose, None, pose.relative.inliers, [], Timings())
     R_1in0, t_1in0, covariance = msg_to_pose(relative_pose_msg(result))
     T_1in0 = se3_inverse(rendered_pair.T_0to1)
     assert rotation_angle_deg(R_1in0.T @ T_1in0[:3, :3]) < 2.0
@@ -180,7 +183,7 @@ def test_pose_stage_and_published_convention(rendered_pair, metric):
 def test_pose_stage_reports_too_few_inliers(rendered_pair):
     k0, k1 = true_matches(rendered_pair, count=12)
     decoded = DecodedPair(STAMP, "cam0", rendered_pair.image0, rendered_pair.image1, None, None,
-                          rendered_pair.K, rendered_pair.K)
+                          rendered_pair.K0, rendered_pair.K1)
     pose, problem = estimate_pose(k0, k1, decoded, PipelineSettings(min_inliers=50))
     assert pose is None and problem.kind is ProblemKind.POSE_FAILED and "< min_inliers 50" in problem.message
 
@@ -239,20 +242,9 @@ def test_parameter_table_validation():
             node_config({**defaults, name: value})
 
 
-def embedded_student_missing() -> str | None:
-    try:
-        Matcher.from_pretrained()
-    except MissingWeightsError as exc:
-        return str(exc)
-    return None
-
-
-@pytest.mark.skipif(embedded_student_missing() is not None,
-                    reason=f"embedded student weights not trained yet: {embedded_student_missing()}")
-def test_embedded_student_recovers_the_rendered_pose(rendered_pair):
-    pipeline = MatchingPipeline(Matcher.from_pretrained(), PipelineSettings())
-    result = pipeline.process(messages(rendered_pair))
+def test_embedded_student_recovers_the_rendered_pose(rendered_pair, embedded_student, stated_pose_error):
+    result = MatchingPipeline(embedded_student, PipelineSettings()).process(messages(rendered_pair))
     assert result.pose is not None, result.pose_skipped_reason
     err_R, err_t = relative_pose_error(result.pose.relative.R, result.pose.relative.t,
                                        rendered_pair.T_0to1[:3, :3], rendered_pair.T_0to1[:3, 3])
-    assert err_R <= 2.0 and err_t <= 10.0  # the bounds of test_ros_node.py::test_rendered_pair_with_known_pose
+    assert err_R <= stated_pose_error.rotation_deg and err_t <= stated_pose_error.translation_direction_deg

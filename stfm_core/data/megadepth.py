@@ -20,7 +20,6 @@ Depth stays in COLMAP units (poses use the same units). The paper normalises it 
 """
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence, TypeVar, Union

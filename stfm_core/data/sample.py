@@ -11,7 +11,7 @@ the original image file: ``original_xy = xy * scale``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
-from typing import Optional, Sequence, Union
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -46,7 +46,8 @@ class RGBDPair:
     scale1: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
-        for i, (image, depth, K) in enumerate(((self.image0, self.depth0, self.K0), (self.image1, self.depth1, self.K1))):
+        views = ((self.image0, self.depth0, self.K0), (self.image1, self.depth1, self.K1))
+        for i, (image, depth, K) in enumerate(views):
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise InputError(f"{self.name}: image{i} must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
             if depth.shape != image.shape[:2] or depth.dtype != np.float32:
@@ -94,7 +95,7 @@ class PairBatch:
     def __len__(self) -> int:
         return self.image0.shape[0]
 
-    def _map_tensors(self, fn) -> "PairBatch":
+    def _map_tensors(self, fn: Callable[[Tensor], Tensor]) -> "PairBatch":
         changes = {f.name: fn(getattr(self, f.name)) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
         return replace(self, **changes)
 

@@ -12,8 +12,9 @@ rectangle, with a bounds test in face coordinates; a z-buffer keeps the first hi
 after the hit (texture coordinates, mip level, shading) is per-face constants gathered by face id
 and combined with per-pixel z, because on a plane all of them are affine in the pixel ray.
 Shading (ambient + directional + a soft point lamp, all by face normal) is fixed in the world, so
-the two views agree except for what a camera changes: exposure gain, gamma, colour cast,
-vignetting, a per-view rescale of the light strengths, blur and noise. Depth is z-depth with a
+the two views agree except for what a camera changes: auto exposure and its error, gamma, colour
+cast, vignetting, a per-view rescale of the light strengths, blur, noise and JPEG compression.
+Colour is handled as RGB planes (3, H, W) until the end. Depth is z-depth with a
 Kinect-like sensor model (axial noise growing with z², mm quantisation, no return beyond a far
 range, at grazing angles, behind occluding edges, and in random dropout blobs).
 
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
@@ -55,8 +56,8 @@ _MIN_INFORMATIVE = 0.3  # least image fraction on furniture or textured room fac
 class SyntheticConfig:
     """What the generator varies. Switch the effects off for exact-geometry tests.
 
-    photometric: per-view exposure gain, gamma, colour cast, vignetting and light strengths.
-    sensor_noise: image blur (defocus / small motion) and read + shot noise.
+    photometric: per-view auto exposure + gain error, gamma, colour cast, vignetting and light strengths.
+    sensor_noise: image blur (defocus / small motion), read + shot noise and JPEG compression.
     depth_noise: depth noise, mm quantisation and invalid (0) pixels like a Kinect.
     """
 
@@ -334,6 +335,7 @@ def _place(rng: np.random.Generator, proto: _Prototype, room: np.ndarray,
 
 
 _MAX_BOXES = 18
+assert 6 + 6 * _MAX_BOXES <= 256, "face ids must fit in uint8 (see Hits)"
 
 
 def _sample_furniture(rng: np.random.Generator, atlas: TextureAtlas, room: np.ndarray) -> list[_PlacedBox]:
@@ -430,7 +432,9 @@ def sample_scene(rng: np.random.Generator, atlas: TextureAtlas, config: Syntheti
 
 @dataclass(frozen=True)
 class Hits:
-    """First hits of a view's pixel rays. depth: (H, W) float32 z-depth; face: (H, W) int64."""
+    """First hits of a view's pixel rays. depth: (H, W) float32 z-depth; face: (H, W) uint8 ids
+    (a scene has at most 256 faces, so per-face tables can be applied with cv2.LUT, the fastest
+    gather there is)."""
 
     depth: np.ndarray
     face: np.ndarray
@@ -451,10 +455,10 @@ def _rays(K: np.ndarray, size: tuple[int, int]) -> _Rays:
     return _Rays(rx, ry)
 
 
-def _affine(rays: _Rays, coefficients: np.ndarray, ys: slice = slice(None), xs: slice = slice(None)) -> np.ndarray:
-    """(h, w) values of coefficients . r over the pixel window (the dot product is affine in x, y)."""
-    a, b, c = (np.float32(v) for v in coefficients)
-    return (rays.ry[ys] * b + c)[:, None] + rays.rx[xs] * a
+def _affine(rays: _Rays, coefficients: np.ndarray) -> np.ndarray:
+    """(H, W) float32 values of coefficients . r (the dot product is affine in the pixel x, y)."""
+    a, b, c = (float(v) for v in coefficients)
+    return (rays.ry * b + c)[:, None] + rays.rx * a
 
 
 def _screen_windows(corners_cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -494,20 +498,19 @@ def cast_rays(scene: Scene, view: PinholeView) -> Hits:
     rays = _rays(view.K, view.size)
     R_wc, centre = view.T_world_cam[:3, :3], view.T_world_cam[:3, 3]
 
-    # Room: the camera is inside, so each axis' exit distance is the larger of its two planes.
-    depth, face = None, None
+    # Room: the camera is inside, so along each axis the ray leaves through the plane it heads
+    # for (x = Lx if it goes +x, else x = 0); the nearest of the three exits is the hit.
+    exits, heads_up = [], []
     with np.errstate(divide="ignore", invalid="ignore"):
         for axis in range(3):
             direction = _affine(rays, R_wc[axis])
-            inv = np.float32(1.0) / direction
-            t = np.maximum(np.float32(scene.room_size[axis] - centre[axis]) * inv, np.float32(-centre[axis]) * inv)
-            axis_face = (2 * axis + (direction > 0)).astype(np.int64)  # x=0 is hit going -x
-            if depth is None:
-                depth, face = t, axis_face
-            else:
-                closer = t < depth
-                np.copyto(depth, t, where=closer)
-                np.copyto(face, axis_face, where=closer)
+            positive = direction > 0
+            bound = np.where(positive, np.float32(scene.room_size[axis] - centre[axis]), np.float32(-centre[axis]))
+            exits.append(bound / direction)
+            heads_up.append(positive.view(np.uint8))
+    depth = np.minimum(np.minimum(exits[0], exits[1]), exits[2])
+    face = np.where(exits[2] == depth, heads_up[2] + np.uint8(4),
+                    np.where(exits[1] == depth, heads_up[1] + np.uint8(2), heads_up[0]))
 
     # Furniture: front-facing faces inside the view, each a plane tested only in its window.
     faces = scene.faces
@@ -518,18 +521,21 @@ def cast_rays(scene: Scene, view: PinholeView) -> Hits:
     offset_v = np.einsum("fi,fi->f", v_cam, origin_cam)
     windows = _screen_windows((faces.corners[6:] - centre) @ R_wc, view.K, view.size)
     visible = (offset_n < 0) & (windows[:, 0] < windows[:, 1]) & (windows[:, 2] < windows[:, 3])
+    # Python floats (weak scalars) keep the window arithmetic in float32 without per-call casts.
+    per_face = np.concatenate([windows, normal_cam, u_cam, v_cam, offset_n[:, None], offset_u[:, None],
+                               offset_v[:, None], faces.extent[6:]], axis=1)[visible].tolist()
     with np.errstate(divide="ignore", invalid="ignore"):
-        for i in np.flatnonzero(visible):
-            x0, x1, y0, y1 = windows[i]
-            ys, xs = slice(y0, y1), slice(x0, x1)
-            eu, ev = faces.extent[6 + i].astype(np.float32)
-            z = np.float32(offset_n[i]) / _affine(rays, normal_cam[i], ys, xs)
-            u = z * _affine(rays, u_cam[i], ys, xs) - np.float32(offset_u[i])
-            v = z * _affine(rays, v_cam[i], ys, xs) - np.float32(offset_v[i])
+        for f, (x0, x1, y0, y1, na, nb, nc, ua, ub, uc, va, vb, vc, on, ou, ov, eu, ev) in zip(
+                (np.flatnonzero(visible) + 6).tolist(), per_face):
+            ys, xs = slice(int(y0), int(y1)), slice(int(x0), int(x1))
+            rx, ry = rays.rx[xs], rays.ry[ys, None]
+            z = on / ((ry * nb + nc) + rx * na)
+            u = z * ((ry * ub + uc) + rx * ua) - ou
+            v = z * ((ry * vb + vc) + rx * va) - ov
             depth_window = depth[ys, xs]
             hit = (z > 0) & (z < depth_window) & (u >= 0) & (u <= eu) & (v >= 0) & (v <= ev)
             np.copyto(depth_window, z, where=hit)
-            np.copyto(face[ys, xs], 6 + i, where=hit)
+            np.copyto(face[ys, xs], f, where=hit)
     return Hits(depth, face)
 
 
@@ -552,6 +558,7 @@ class Exposure:
     motion_angle: float = 0.0  # rad
     read_noise: float = 0.0  # std in [0, 1] intensity units
     shot_noise: float = 0.0  # std = shot_noise * sqrt(intensity)
+    jpeg_quality: int = 0  # 0: none; else JPEG round trip at this quality (ScanNet's colour is JPEG)
 
 
 def sample_exposure(rng: np.random.Generator, config: SyntheticConfig) -> Exposure:
@@ -574,6 +581,7 @@ def sample_exposure(rng: np.random.Generator, config: SyntheticConfig) -> Exposu
             motion_angle=float(rng.uniform(0, np.pi)),
             read_noise=float(rng.uniform(0.003, 0.015)),
             shot_noise=float(rng.uniform(0.005, 0.03)),
+            jpeg_quality=int(rng.integers(60, 96)) if rng.random() < 0.5 else 0,
         )
     return exposure
 
@@ -586,6 +594,13 @@ class RenderedView:
     colour: np.ndarray
     depth: np.ndarray
     cos_incidence: np.ndarray
+
+
+def _lookup_tables(per_face: np.ndarray) -> np.ndarray:
+    """(k, F) per-face values -> (k, 256) contiguous cv2.LUT tables (unused ids 0)."""
+    tables = np.zeros((len(per_face), 256), per_face.dtype)
+    tables[:, : per_face.shape[1]] = per_face
+    return tables
 
 
 def shade(scene: Scene, atlas: TextureAtlas, view: PinholeView, hits: Hits,
@@ -613,8 +628,8 @@ def shade(scene: Scene, atlas: TextureAtlas, view: PinholeView, hits: Hits,
         np.stack([camera_height, texels_per_m / view.K[0, 0], lamp_height * lamp,  # 8-10
                   ambient + sun * sun_lambert], axis=1),  # 11
         faces.tint,  # 12-14
-    ], axis=1).T.astype(np.float32)  # (15, F), contiguous rows: gathering row by row is fastest
-    px = [np.take(row, f) for row in table]  # 15 x (H, W)
+    ], axis=1).T.astype(np.float32)  # (15, F)
+    px = [cv2.LUT(f, lut) for lut in _lookup_tables(table)]  # 15 x (H, W)
 
     def texel(c: np.ndarray) -> np.ndarray:
         return z * (rays.rx * c[0] + rays.ry[:, None] * c[1] + c[2]) + c[3]
@@ -625,7 +640,7 @@ def shade(scene: Scene, atlas: TextureAtlas, view: PinholeView, hits: Hits,
     zr = z * r_norm  # distance along the ray
     cos = np.minimum(px[8] / zr, np.float32(1.0))
     footprint = px[9] * zr / np.maximum(cos, np.float32(0.2))
-    albedo = atlas.sample(np.take(faces.texture, f), tu, tv, footprint)
+    albedo = atlas.sample(cv2.LUT(f, _lookup_tables(faces.texture[None].astype(np.int32))[0]), tu, tv, footprint)
 
     lamp_cam = R_wc.T @ (lights.lamp_position - centre)
     dist2 = z * (z * r2 - 2 * _affine(rays, lamp_cam)) + np.float32(lamp_cam @ lamp_cam)
@@ -661,7 +676,7 @@ def _unit_noise(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def capture_image(colour: np.ndarray, exposure: Exposure, rng: np.random.Generator) -> np.ndarray:
-    """Camera response: exposure, colour cast, vignetting, blur, noise, gamma.
+    """Camera response: exposure, colour cast, vignetting, blur, noise, gamma, JPEG.
 
     colour: (3, H, W) float32 planes (planar because numpy broadcasts over contiguous planes
     many times faster than over an innermost axis of 3). Returns (H, W, 3) uint8 RGB."""
@@ -699,7 +714,11 @@ def capture_image(colour: np.ndarray, exposure: Exposure, rng: np.random.Generat
     # 8-bit quantisation (saturating), then the gamma curve as a lookup table.
     lut = np.round(255.0 * (np.arange(256) / 255.0) ** (1.0 / exposure.gamma)).astype(np.uint8)
     planes = [cv2.LUT(cv2.convertScaleAbs(np.maximum(plane, np.float32(0.0)), alpha=255.0), lut) for plane in image]
-    return cv2.merge(planes)
+    if not exposure.jpeg_quality:
+        return cv2.merge(planes)
+    bgr = cv2.merge(planes[::-1])  # OpenCV's JPEG expects BGR (its luma weights depend on it)
+    _, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, exposure.jpeg_quality])
+    return cv2.cvtColor(cv2.imdecode(encoded, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def capture_depth(depth: np.ndarray, cos_incidence: np.ndarray, max_range: float, min_range: float,
@@ -809,7 +828,8 @@ def _sample_camera0(rng: np.random.Generator, scene: Scene) -> Optional[np.ndarr
     return None
 
 
-def _sample_camera1(rng: np.random.Generator, scene: Scene, T0: np.ndarray, config: SyntheticConfig) -> Optional[np.ndarray]:
+def _sample_camera1(rng: np.random.Generator, scene: Scene, T0: np.ndarray,
+                    config: SyntheticConfig) -> Optional[np.ndarray]:
     """Camera 1 moved 0.1-1.0 m from camera 0, looking near camera 0's line of sight."""
     direction = rng.normal(size=3) * [1.0, 1.0, 0.4]
     direction /= np.linalg.norm(direction)
@@ -957,7 +977,8 @@ class SyntheticScenes:
         image = capture_image(rendered.colour, exposure, rng)
         depth = rendered.depth
         if self.config.depth_noise:
-            depth = capture_depth(depth, rendered.cos_incidence, scene.depth_max_range, self.config.depth_range_m[0], rng)
+            depth = capture_depth(depth, rendered.cos_incidence, scene.depth_max_range,
+                                  self.config.depth_range_m[0], rng)
         return CapturedView(image, np.ascontiguousarray(depth, dtype=np.float32))
 
     def pair_geometry(self, seed: int) -> PairGeometry:

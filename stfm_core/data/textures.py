@@ -193,20 +193,22 @@ def load_photo_texture(path: Path, size: int = TEXTURE_SIZE) -> np.ndarray:
 class TextureAtlas:
     """All textures with their mip levels in one flat texel array per colour channel.
 
-    texels: (3, N) uint8 (planar: a gather per channel is much faster than one of 3-byte rows); level_base: (T, MIP_LEVELS) int64 index of texel (0, 0) of each level;
-    kinds: (T,) kind of each texture.
+    texels: (3, N) uint8, planar (a gather per channel is much faster than one of 3-byte rows);
+    level_base: (T, MIP_LEVELS) int64 index of texel (0, 0) of each level;
+    kinds: (T,) kind of each texture; ids_by_kind: kind -> (n,) texture ids.
     """
 
     texels: np.ndarray
     level_base: np.ndarray
     kinds: tuple[TextureKind, ...]
+    ids_by_kind: dict[TextureKind, np.ndarray]
 
     def __len__(self) -> int:
         return len(self.kinds)
 
     def ids_of(self, kind: TextureKind) -> np.ndarray:
         """(n,) ids of the textures of one kind."""
-        return _ids_by_kind(self.kinds).get(kind, np.zeros(0, np.int64))
+        return self.ids_by_kind.get(kind, np.zeros(0, np.int64))
 
     def sample(self, texture: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         """Nearest-texel lookup at the mip level matching the footprint.
@@ -237,11 +239,6 @@ _LEVEL_SIDE = _LEVEL_SIDE_INT.astype(np.float32)
 _LEVEL_INV_STEP = np.array([2.0**-level for level in range(MIP_LEVELS)], dtype=np.float32)
 
 
-@functools.lru_cache(maxsize=8)
-def _ids_by_kind(kinds: tuple[TextureKind, ...]) -> dict[TextureKind, np.ndarray]:
-    return {kind: np.array([i for i, k in enumerate(kinds) if k == kind], dtype=np.int64) for kind in set(kinds)}
-
-
 def build_atlas(textures: list[np.ndarray], kinds: list[TextureKind]) -> TextureAtlas:
     """Stack (TEXTURE_SIZE, TEXTURE_SIZE, 3) uint8 textures and their mip pyramids."""
     chunks, bases, offset = [], np.zeros((len(textures), MIP_LEVELS), np.int64), 0
@@ -255,7 +252,8 @@ def build_atlas(textures: list[np.ndarray], kinds: list[TextureKind]) -> Texture
             offset += level_image.shape[0] * level_image.shape[1]
             level_image = cv2.resize(level_image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
     texels = np.ascontiguousarray(np.concatenate(chunks).T)
-    return TextureAtlas(texels=texels, level_base=bases, kinds=tuple(kinds))
+    ids_by_kind = {kind: np.flatnonzero([k == kind for k in kinds]) for kind in set(kinds)}
+    return TextureAtlas(texels=texels, level_base=bases, kinds=tuple(kinds), ids_by_kind=ids_by_kind)
 
 
 # How many procedural textures of each kind the bank holds. Scenes add variety on top with
@@ -281,17 +279,16 @@ def texture_atlas(texture_dir: Optional[Path] = None) -> TextureAtlas:
     Cached per process (each DataLoader worker builds its own on first use); identical in every
     process, so rendering by seed is reproducible anywhere.
     """
+    paths = [] if texture_dir is None else photo_paths(Path(texture_dir))
+    if texture_dir is not None and not paths:
+        raise FileNotFoundError(f"texture_dir {texture_dir} holds no {'/'.join(PHOTO_SUFFIXES)} images")
     rng = np.random.default_rng(PROCEDURAL_SEED)
     textures, kinds = [], []
     for kind, count in PROCEDURAL_COUNTS.items():
         for _ in range(count):
             textures.append(procedural_texture(kind, rng))
             kinds.append(kind)
-    if texture_dir is not None:
-        paths = photo_paths(Path(texture_dir))
-        if not paths:
-            raise FileNotFoundError(f"texture_dir {texture_dir} holds no {'/'.join(PHOTO_SUFFIXES)} images")
-        for path in paths:
-            textures.append(load_photo_texture(path))
-            kinds.append(TextureKind.PHOTO)
+    for path in paths:
+        textures.append(load_photo_texture(path))
+        kinds.append(TextureKind.PHOTO)
     return build_atlas(textures, kinds)

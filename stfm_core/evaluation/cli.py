@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 
 from stfm_core.errors import StfmError
 from stfm_core.evaluation.estimators import Estimator, make_estimator
-from stfm_core.evaluation.methods import BUILTIN_METHODS, Method, make_method
+from stfm_core.evaluation.methods import BUILTIN_METHODS, Method, learned_method, make_method
 from stfm_core.evaluation.readers import ALIASES, READERS, PairReader, detect_dataset, open_dataset
 from stfm_core.evaluation.report import write_report
 from stfm_core.evaluation.runner import DatasetOutcome, run_dataset
@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--method", action="append", choices=list(BUILTIN_METHODS), dest="methods",
                         help="method to evaluate (repeatable; default: sift)")
     parser.add_argument("--weights", type=Path, help="checkpoint for the 'student' method instead of the embedded one")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                        help="also evaluate the checkpoint PATH as method NAME (repeatable; RGB-D checkpoints get "
+                             "depth like the teacher)")
     parser.add_argument("--resize-long-side", type=int, metavar="PX",
                         help="working resolution of the learned methods (default: the model's)")
     parser.add_argument("--estimator", action="append", choices=["opencv", "poselib"], dest="estimators",
@@ -53,8 +56,15 @@ def _shared_sets(root: Path) -> list[tuple[str, Optional[Path], str]]:
     return found
 
 
-def _make_methods(names: Sequence[str], weights: Optional[Path], resize_long_side: Optional[int]) -> list[Method]:
-    return [make_method(name, weights, resize_long_side) for name in dict.fromkeys(names)]
+def _make_methods(names: Sequence[str], weights: Optional[Path], resize_long_side: Optional[int],
+                  checkpoints: Sequence[str] = ()) -> list[Method]:
+    methods = [make_method(name, weights, resize_long_side) for name in dict.fromkeys(names)]
+    for spec in checkpoints:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--checkpoint expects NAME=PATH, got {spec!r}")
+        methods.append(learned_method(Path(path), name, resize_long_side))
+    return methods
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -78,7 +88,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     command = "stfm eval " + shlex.join(argv)
     try:
         estimators: list[Estimator] = [make_estimator(e) for e in dict.fromkeys(args.estimators or ["opencv"])]
-        methods = _make_methods(args.methods or ["sift"], args.weights, args.resize_long_side)
+        methods = _make_methods(args.methods or ([] if args.checkpoint else ["sift"]), args.weights,
+                                args.resize_long_side, args.checkpoint)
     except (StfmError, ImportError, ValueError) as exc:
         print(f"stfm eval: error: {exc}", file=sys.stderr)
         return 2

@@ -118,7 +118,8 @@ class LearnedMatcher:
         )
 
 
-def _learned(source: Optional[str | Path], name: str, resize_long_side: Optional[int]) -> Method:
+def learned_method(source: Optional[str | Path], name: str, resize_long_side: Optional[int]) -> Method:
+    """A Matcher from a checkpoint path, "teacher", or the embedded student (None), as method `name`."""
     from stfm_core import Matcher  # lazy: torch is only loaded for learned methods
 
     matcher = Matcher.from_pretrained(source) if source is not None else Matcher.from_pretrained()
@@ -130,8 +131,8 @@ def _learned(source: Optional[str | Path], name: str, resize_long_side: Optional
 
 # name -> factory(weights, resize_long_side); the baselines ignore both.
 BUILTIN_METHODS: dict[str, Callable[[Optional[Path], Optional[int]], Method]] = {
-    "student": lambda weights, size: _learned(weights, "student", size),
-    "teacher": lambda weights, size: _learned("teacher", "teacher", size),
+    "student": lambda weights, size: learned_method(weights, "student", size),
+    "teacher": lambda weights, size: learned_method("teacher", "teacher", size),
     "sift": lambda weights, size: Method("sift", SiftRatioMatcher()),
     "orb": lambda weights, size: Method("orb", OrbCrossCheckMatcher()),
 }

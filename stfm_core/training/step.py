@@ -48,10 +48,11 @@ class TrainingStep(nn.Module):
         b = x0.shape[0]
         m0 = None if feats.mask0_c is None else feats.mask0_c.view(b, *feats.shape0_c)
         m1 = None if feats.mask1_c is None else feats.mask1_c.view(b, *feats.shape1_c)
-        with torch.autocast(x0.device.type, enabled=False):  # geometry needs fp32: bf16 misplaces pixels
+        # Geometry needs fp32 (bf16 misplaces pixels). Every loader gives depth and K in the pixels of the
+        # network input (MegaDepth's resize is applied to K and depth too), so no scale factors here.
+        with torch.autocast(x0.device.type, enabled=False):
             sup = coarse_supervision(batch.depth0, batch.depth1, batch.K0, batch.K1, batch.T_0to1, batch.T_1to0,
-                                     feats.shape0_c, feats.shape1_c, scale=8, scale0=batch.scale0,
-                                     scale1=batch.scale1, mask0=m0, mask1=m1)
+                                     feats.shape0_c, feats.shape1_c, scale=8, mask0=m0, mask1=m1)
         pred = select_matches(scores.conf.detach().float(), cfg.match_threshold, cfg.border_rm, feats.shape0_c,
                               feats.shape1_c, feats.mask0_c, feats.mask1_c)
         cells = min(feats.feat_c0.shape[1], feats.feat_c1.shape[1]) * b
@@ -61,7 +62,7 @@ class TrainingStep(nn.Module):
         window = cfg.window_size
         expec_f = self.net.refine(feats, chosen.b_ids, chosen.i_ids, chosen.j_ids, window)
         with torch.autocast(x0.device.type, enabled=False):
-            expec_f_gt = fine_supervision(sup, chosen.b_ids, chosen.i_ids, chosen.j_ids, window, 2, batch.scale1)
+            expec_f_gt = fine_supervision(sup, chosen.b_ids, chosen.i_ids, chosen.j_ids, window, 2)
         weight = None if feats.mask0_c is None else coarse_pair_weight(feats.mask0_c, feats.mask1_c)
         if self.teacher is None:
             return teacher_loss(scores.conf, sup.conf_matrix_gt, expec_f, expec_f_gt, weights=self.weights,

@@ -165,7 +165,6 @@ class Trainer:
         self.step_module = TrainingStep(self.net, teacher, use_mqd=cfg.use_mqd, use_attentive=cfg.use_attentive,
                                         weights=LossWeights.indoor(), mqd_temperature=cfg.mqd_temperature,
                                         coarse_percent=cfg.coarse_percent).to(self.device)
-        self.step_module.generator.manual_seed(cfg.seed + self.rank)
         params = [p for p in self.net.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -175,7 +174,8 @@ class Trainer:
         self.wall_s = 0.0
         self.engine: torch.nn.Module = self.step_module
         if self.world > 1:
-            self.engine = DistributedDataParallel(self.step_module,
+            # find_unused_parameters: a batch without any ground-truth match skips the fine level
+            self.engine = DistributedDataParallel(self.step_module, find_unused_parameters=True,
                                                   device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def _load_teacher(self) -> FrozenTeacher:
@@ -198,7 +198,7 @@ class Trainer:
         state = {"state_dict": self.net.state_dict(), "stfm_config": self.net.config.to_dict(),
                  "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                  "step": self.step, "pairs_seen": self.pairs_seen, "wall_s": self.wall_s,
-                 "torch_rng": torch.get_rng_state(), "sampler_rng": self.step_module.generator.get_state(),
+                 "torch_rng": torch.get_rng_state(),
                  "train_config": dataclasses.asdict(self.cfg)}
         tmp = self.state_path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -223,7 +223,6 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.pairs_seen, self.wall_s = state["step"], state["pairs_seen"], state["wall_s"]
         torch.set_rng_state(state["torch_rng"])
-        self.step_module.generator.set_state(state["sampler_rng"])
         return True
 
     # -- loop ---------------------------------------------------------------------------------------
@@ -245,6 +244,10 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         logged: dict[str, float] = {}
         for k, batch in enumerate(micro_batches):
+            # The random ground-truth padding of the fine level depends only on which micro-batch of the
+            # run this is, so N ranks and one process accumulating N micro-batches draw the same matches.
+            micro_index = (self.step * self.cfg.accumulate + k) * self.world + self.rank
+            self.step_module.generator.manual_seed(self.cfg.seed * 1_000_003 + micro_index)
             sync = (contextlib.nullcontext() if not isinstance(self.engine, DistributedDataParallel)
                     or k == len(micro_batches) - 1 else self.engine.no_sync())
             with sync:

@@ -1,0 +1,79 @@
+"""Settings of the SLAM front end: when tracking counts as lost, when a frame becomes a keyframe."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from stfm_core.errors import InputError
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """Thresholds of `FrontEnd`; the defaults suit 640x480-class images and the stfm matcher.
+
+    Tracking status (per frame, against the current keyframe):
+        min_matches: fewer matches than this (after removing duplicates), or fewer geometric
+            inliers than this, and the frame is LOST: no tracks, no pose.
+        min_inliers: fewer geometric inliers than this and the pose is FEW_MATCHES (still
+            estimated and reported, with its covariance, but not to be trusted blindly).
+        min_parallax_px: median rotation-compensated parallax (pixels) below which two views
+            without known depth cannot fix a translation: the frame is LOW_PARALLAX and gets a
+            rotation-only pose. In a scale-free segment it is also the parallax at which the
+            segment initialises (that frame becomes a keyframe and its tracks are triangulated).
+        ransac_px: inlier threshold (pixels) of the essential-matrix, homography and epipolar
+            checks.
+        pnp_ransac_px: reprojection inlier threshold (pixels) of PnP.
+        ransac_confidence: RANSAC success probability of all estimators.
+        min_pnp_points: depth-backed matches needed for PnP; with fewer, two-view geometry is used.
+
+    Keyframes (a tracked frame becomes the next keyframe when any of these fires):
+        keyframe_min_overlap: its inliers fall below this fraction of the most inliers any frame
+            had against the current keyframe (the views overlap less and less).
+        keyframe_min_inliers: its inliers fall below this count. Keep it well above min_inliers
+            so that the switch happens while tracking is still VALID.
+        keyframe_max_parallax_px: its median rotation-compensated parallax exceeds this (wide
+            enough for triangulation, before the matcher has to bridge a wide baseline).
+
+    Track identity:
+        same_point_px: a keyframe keypoint within this distance of a keypoint already seen in
+            that keyframe continues its track. The stfm matcher puts keyframe keypoints on its
+            coarse grid and SIFT re-detects the same positions, so a small tolerance suffices.
+        carry_radius_px: when a frame becomes the keyframe, its tracks sit at refined positions
+            that the next matches (on the new keyframe's grid) do not hit exactly; a new keyframe
+            keypoint within this radius observes the carried track (shifted by the offset between
+            the two). About half the matcher's coarse cell (8 px at the network's resolution):
+            larger keeps more tracks alive across switches, but the offset is carried over a
+            wider stretch of surface (wrong across depth edges).
+        min_triangulation_deg: scale-free mode: tracks get a depth at a keyframe switch only if
+            their two rays meet at least at this angle.
+    """
+
+    min_matches: int = 15
+    min_inliers: int = 40
+    min_parallax_px: float = 8.0
+    ransac_px: float = 1.0
+    pnp_ransac_px: float = 2.0
+    ransac_confidence: float = 0.999
+    min_pnp_points: int = 12
+    keyframe_min_overlap: float = 0.6
+    keyframe_min_inliers: int = 80
+    keyframe_max_parallax_px: float = 40.0
+    same_point_px: float = 0.5
+    carry_radius_px: float = 4.0
+    min_triangulation_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise InputError(f"FrontEndConfig.{f.name} must be a number >= 0, got {value!r}")
+        if self.min_matches < 5:
+            raise InputError(f"FrontEndConfig.min_matches must be >= 5 (five-point solver), got {self.min_matches}")
+        if self.min_pnp_points < 6:
+            raise InputError(f"FrontEndConfig.min_pnp_points must be >= 6, got {self.min_pnp_points}")
+        if not 0 < self.ransac_confidence < 1:
+            raise InputError(f"FrontEndConfig.ransac_confidence must be in (0, 1), got {self.ransac_confidence}")
+        if not self.keyframe_min_overlap <= 1:
+            raise InputError(f"FrontEndConfig.keyframe_min_overlap must be in [0, 1], got {self.keyframe_min_overlap}")
+        if self.same_point_px > self.carry_radius_px:
+            raise InputError("FrontEndConfig.same_point_px must not exceed carry_radius_px")

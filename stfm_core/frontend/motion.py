@@ -1,0 +1,334 @@
+"""Pose of a frame relative to its keyframe from matches: PnP, essential matrix or rotation only.
+
+Convention as in `stfm_core.geometry`: ``T_0to1`` maps keyframe (0) coordinates to frame (1)
+coordinates, ``X1 = R @ X0 + t``. Covariances are of the frame's pose in the keyframe,
+``T_keyframe_camera = inv(T_0to1)``, under a right perturbation ``T_hat @ exp(xi)`` with
+``xi = (translation, rotation)`` in the frame's camera axes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from stfm_core.frontend.config import FrontEndConfig
+from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
+from stfm_core.geometry import (
+    estimate_pose_pnp,
+    estimate_relative_pose,
+    make_se3,
+    normalize_keypoints,
+    rotation_angle_deg,
+    skew,
+    symmetric_epipolar_distance,
+)
+
+# chi-square with 2 degrees of freedom has median 2 ln 2: median(|r|^2) / MEDIAN_CHI2_2 estimates
+# the per-axis pixel variance robustly (outliers left by RANSAC barely move a median).
+MEDIAN_CHI2_2 = 2.0 * np.log(2.0)
+MIN_PIXEL_STD = 0.25  # px; floor on the noise estimate (exact synthetic matches would give 0)
+MAX_ROTATION_DISAGREEMENT_DEG = 5.0
+
+
+@dataclass(frozen=True)
+class MotionEstimate:
+    """The outcome of `estimate_motion` for N matches.
+
+    T_0to1: (4, 4); inliers: (N,) bool; covariance: (6, 6), see the module docstring;
+    translation_observed: False when only the rotation is determined (the translation is zero
+    and its variance ``UNOBSERVED_VARIANCE``); parallax_px: median rotation-compensated parallax
+    of the matches (pixels).
+    """
+
+    status: TrackingStatus
+    T_0to1: np.ndarray
+    inliers: np.ndarray
+    covariance: np.ndarray
+    translation_observed: bool
+    parallax_px: float
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def backproject(kpts: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) at depths (N,) -> camera points (N, 3)."""
+    rays = np.concatenate([normalize_keypoints(kpts, K), np.ones((len(kpts), 1))], axis=1)
+    return rays * np.asarray(depth, np.float64)[:, None]
+
+
+def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera points (N, 3) -> pixels (N, 2)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = points[:, :2] / points[:, 2:3]
+    return uv * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
+
+
+def rotation_parallax(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, K0: np.ndarray,
+                      K1: np.ndarray) -> np.ndarray:
+    """(N,) pixel distance between kpts1 and kpts0 rotated into view 1 (the parallax that only a
+    translation can cause)."""
+    rays = np.concatenate([normalize_keypoints(kpts0, K0), np.ones((len(kpts0), 1))], axis=1)
+    return np.linalg.norm(project(rays @ R.T, K1) - kpts1, axis=1)
+
+
+def fit_rotation(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, thresh_px: float,
+                 confidence: float) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """Rotation-only motion (R (3, 3), inliers (N,) bool), or None.
+
+    Under pure rotation normalised points map by the homography R; RANSAC fits a homography in
+    normalised coordinates, and the nearest rotation to it (SVD) is taken.
+    """
+    n0, n1 = normalize_keypoints(kpts0, K0), normalize_keypoints(kpts1, K1)
+    thresh = thresh_px / np.mean([K1[0, 0], K1[1, 1]])
+    H, mask = cv2.findHomography(n0, n1, cv2.RANSAC, thresh, confidence=confidence)
+    if H is None or mask is None:
+        return None
+    if np.linalg.det(H) < 0:  # H is known up to scale, sign included
+        H = -H
+    U, _, Vt = np.linalg.svd(H)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    inliers = rotation_parallax(kpts0, kpts1, R, K0, K1) <= thresh_px
+    return R, inliers
+
+
+def epipolar_inliers(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, thresh_px: float,
+                     confidence: float) -> np.ndarray:
+    """(N,) bool: the matches consistent with the RANSAC essential matrix.
+
+    Unlike ``estimate_relative_pose(...).inliers`` this skips the chirality test, which picks a
+    translation at random when there is hardly any: at low parallax it rejects good matches.
+    """
+    n0, n1 = normalize_keypoints(kpts0, K0), normalize_keypoints(kpts1, K1)
+    thresh = thresh_px / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh, prob=confidence, method=cv2.RANSAC)
+    except cv2.error:  # degenerate samples (callers remove duplicate points, not all collinear sets)
+        return np.zeros(len(kpts0), bool)
+    if E is None or mask is None:
+        return np.zeros(len(kpts0), bool)
+    return mask.ravel() > 0
+
+
+def transfer_offsets(offsets: np.ndarray, kpts0: np.ndarray, R: np.ndarray, K0: np.ndarray,
+                     K1: np.ndarray) -> np.ndarray:
+    """Small image-0 displacements (N, 2) at kpts0 (N, 2) carried into image 1 (N, 2).
+
+    Uses the local derivative of the rotation's homography ``K1 R K0^-1``; what the translation
+    adds is second order in the (few-pixel) offsets.
+    """
+    H = K1 @ R @ np.linalg.inv(K0)
+    x = np.concatenate([kpts0, np.ones((len(kpts0), 1))], axis=1) @ H.T
+    uv = x[:, :2] / x[:, 2:3]
+    J = (H[None, :2, :2] - uv[:, :, None] * H[None, 2:3, :2]) / x[:, 2, None, None]  # (N, 2, 2)
+    return np.einsum("nij,nj->ni", J, offsets)
+
+
+def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                min_angle_deg: float) -> np.ndarray:
+    """Points (N, 3) in camera-0 coordinates by linear triangulation; NaN rows where a point lies
+    behind a camera or its rays meet at less than ``min_angle_deg``."""
+    n0, n1 = normalize_keypoints(kpts0, K0), normalize_keypoints(kpts1, K1)
+    P0 = np.eye(3, 4)
+    P1 = np.asarray(T_0to1, np.float64)[:3]
+    homog = cv2.triangulatePoints(P0, P1, n0.T, n1.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X0 = (homog[:3] / homog[3]).T
+    X1 = X0 @ P1[:, :3].T + P1[:, 3]
+    centre1 = -P1[:, :3].T @ P1[:, 3]  # camera-1 centre in camera-0 coordinates
+    ray0, ray1 = X0, X0 - centre1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.sum(ray0 * ray1, axis=1) / (np.linalg.norm(ray0, axis=1) * np.linalg.norm(ray1, axis=1))
+    angle = np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
+    ok = (X0[:, 2] > 0) & (X1[:, 2] > 0) & (angle >= min_angle_deg) & np.isfinite(X0).all(axis=1)
+    X0[~ok] = np.nan
+    return X0
+
+
+def _projection_jacobian(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(M, 2, 3) derivative of the pixel projection at camera points (M, 3)."""
+    x, y, z = points.T
+    fx, fy = K[0, 0], K[1, 1]
+    J = np.zeros((len(points), 2, 3))
+    J[:, 0, 0] = fx / z
+    J[:, 0, 2] = -fx * x / z**2
+    J[:, 1, 1] = fy / z
+    J[:, 1, 2] = -fy * y / z**2
+    return J
+
+
+def _pixel_variance(residuals: np.ndarray) -> float:
+    variance = float(np.median(np.sum(residuals**2, axis=1)) / MEDIAN_CHI2_2) if len(residuals) else 0.0
+    return max(variance, MIN_PIXEL_STD**2)
+
+
+def _inverse_information(information: np.ndarray) -> np.ndarray:
+    try:
+        covariance = np.linalg.inv(information)
+    except np.linalg.LinAlgError:
+        return np.diag(np.full(len(information), UNOBSERVED_VARIANCE))
+    covariance = 0.5 * (covariance + covariance.T)
+    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) <= 0):
+        return np.diag(np.full(len(information), UNOBSERVED_VARIANCE))
+    return np.minimum(covariance, UNOBSERVED_VARIANCE)
+
+
+def pose_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """(6, 6) Gauss-Newton covariance of the frame pose from reprojections.
+
+    points1: (M, 3) the matched points in frame coordinates, as the estimated pose puts them;
+    pixels1: (M, 2) their observed pixels. With ``T_kc = T_hat @ exp(xi)`` the points move as
+    ``X1 = exp(-xi) X1_hat``, i.e. ``dX1/d(trans) = -I`` and ``dX1/d(rot) = [X1]x``. The points
+    are taken as exact, so keyframe-depth noise is not part of the result.
+    """
+    if len(points1) < 3:
+        return np.diag(np.full(6, UNOBSERVED_VARIANCE))
+    J = _projection_jacobian(points1, K1) @ np.concatenate(
+        [np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), np.stack([skew(p) for p in points1])], axis=2)
+    variance = _pixel_variance(project(points1, K1) - pixels1)
+    information = np.einsum("mki,mkj->ij", J, J) / variance
+    return _inverse_information(information)
+
+
+def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of a rotation-only pose: rays1 (M, 3) the matched directions in frame
+    coordinates, pixels1 (M, 2). Translation variance is ``UNOBSERVED_VARIANCE``."""
+    covariance = np.diag(np.full(6, UNOBSERVED_VARIANCE))
+    if len(rays1) < 2:
+        return covariance
+    J = _projection_jacobian(rays1, K1) @ np.stack([skew(p) for p in rays1])
+    variance = _pixel_variance(project(rays1, K1) - pixels1)
+    covariance[3:, 3:] = _inverse_information(np.einsum("mki,mkj->ij", J, J) / variance)
+    return covariance
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a (4, 4) rigid transform for ``xi = (translation, rotation)``:
+    ``T exp(xi) T^-1 = exp(adjoint(T) @ xi)``."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = skew(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def compose_covariance(T_keyframe_camera: np.ndarray, world_keyframe: np.ndarray,
+                       keyframe_camera: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of ``T_world_camera = T_world_keyframe @ T_keyframe_camera`` from the two
+    right-perturbation covariances (independent), to first order:
+    ``Ad(T_camera_keyframe) S_wk Ad(.)^T + S_kc``; capped at ``UNOBSERVED_VARIANCE``."""
+    A = adjoint(np.linalg.inv(T_keyframe_camera))
+    covariance = A @ world_keyframe @ A.T + keyframe_camera
+    return np.clip(0.5 * (covariance + covariance.T), -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
+
+
+def covariance_in_parent_axes(T_parent_child: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of (position, rotation vector) in the parent frame's axes, the way ROS
+    reads PoseWithCovariance, from a right-perturbation covariance of ``T_parent_child``.
+
+    With ``T exp(xi)`` the position moves by ``R @ xi[:3]`` and the rotation by ``R @ xi[3:]``
+    about parent axes, so the map is ``blockdiag(R, R)``.
+    """
+    R = np.asarray(T_parent_child, np.float64)[:3, :3]
+    J = np.zeros((6, 6))
+    J[:3, :3] = R
+    J[3:, 3:] = R
+    return J @ covariance @ J.T
+
+
+def _sparse_depth(kpts0: np.ndarray, depth0: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """A depth image of ``shape`` holding depth0 (N,) at the rounded kpts0 (N, 2), 0 elsewhere.
+
+    `estimate_pose_pnp` samples image-0 depth at the nearest pixel; the keyframe depth of a track
+    may come from the sensor or from an earlier keyframe, so it is written where PnP will look.
+    Written in input order: when two keypoints round to one pixel the later one's depth is used
+    for both (callers pass matches sorted by ascending confidence).
+    """
+    image = np.zeros(shape, np.float32)
+    known = np.isfinite(depth0) & (depth0 > 0)
+    xi = np.clip(np.round(kpts0[known, 0]).astype(np.int64), 0, shape[1] - 1)
+    yi = np.clip(np.round(kpts0[known, 1]).astype(np.int64), 0, shape[0] - 1)
+    image[yi, xi] = depth0[known]
+    return image
+
+
+def _inlier_status(num_inliers: int, config: FrontEndConfig) -> TrackingStatus:
+    return TrackingStatus.VALID if num_inliers >= config.min_inliers else TrackingStatus.FEW_MATCHES
+
+
+def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                    image0_shape: tuple[int, int], keyframe_has_depth: bool,
+                    config: FrontEndConfig) -> Optional[MotionEstimate]:
+    """The frame's motion from N keyframe->frame matches, or None when tracking is lost.
+
+    kpts0, kpts1: (N, 2) pixels (sorted by ascending confidence); depth0: (N,) keyframe depth at
+    kpts0, NaN unknown; image0_shape: keyframe (H, W); keyframe_has_depth: whether the keyframe
+    knows any depth (then a two-view translation would be in a different, unknown scale).
+
+    * >= ``min_pnp_points`` depth-backed matches: PnP (metric, or in the segment's unit); matches
+      without depth are verified by their epipolar distance under that pose.
+    * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
+    * else the essential matrix: on a keyframe without any depth (a segment that has not
+      initialised) its unit translation defines the segment's unit, if VALID; otherwise only
+      its rotation is used (FEW_MATCHES).
+    """
+    num_depth = int(np.sum(np.isfinite(depth0) & (depth0 > 0)))
+    if num_depth >= config.min_pnp_points:
+        pose = estimate_pose_pnp(kpts0, kpts1, _sparse_depth(kpts0, depth0, image0_shape), K0, K1,
+                                 thresh_px=config.pnp_ransac_px, confidence=config.ransac_confidence)
+        if pose is not None and pose.num_inliers >= config.min_matches:
+            has_depth = pose.inliers  # PnP inliers all have depth
+            no_depth = ~(np.isfinite(depth0) & (depth0 > 0))
+            f = np.mean([K1[0, 0], K1[1, 1]])
+            epipolar = symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
+            inliers = has_depth | (no_depth & (epipolar <= 2.0 * (config.ransac_px / f) ** 2))
+            points1 = backproject(kpts0[has_depth], depth0[has_depth], K0) @ pose.R.T + pose.t
+            return MotionEstimate(
+                status=_inlier_status(int(inliers.sum()), config), T_0to1=pose.T_0to1, inliers=inliers,
+                covariance=pose_covariance(points1, kpts1[has_depth], K1), translation_observed=True,
+                parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], pose.R, K0, K1))))
+
+    rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
+    pose = estimate_relative_pose(kpts0, kpts1, K0, K1, thresh_px=config.ransac_px,
+                                  confidence=config.ransac_confidence)
+    two_view = pose is not None and pose.num_inliers >= config.min_matches
+    if rotation is None and not two_view:
+        return None
+    R, rot_inliers = rotation if rotation is not None else (pose.R, np.zeros(len(kpts0), bool))
+    # A pure-rotation fit absorbs part of a small sideways translation into the rotation; the
+    # essential matrix does not, so its rotation is preferred unless it is way off (degenerate E).
+    if two_view and rotation_angle_deg(pose.R.T @ R) < MAX_ROTATION_DISAGREEMENT_DEG:
+        R = pose.R
+    parallax = float(np.median(rotation_parallax(kpts0, kpts1, R, K0, K1)))
+    if parallax < config.min_parallax_px:
+        # Matches with a little parallax miss the rotation model but still fit an epipolar
+        # geometry (degenerate for the translation, not for verifying matches).
+        inliers = rot_inliers | epipolar_inliers(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
+        return _rotation_only(kpts0, kpts1, K0, K1, R, inliers, TrackingStatus.LOW_PARALLAX, parallax, config)
+    if not two_view:
+        return None
+    status = _inlier_status(pose.num_inliers, config)
+    if keyframe_has_depth or status is not TrackingStatus.VALID:
+        return _rotation_only(kpts0, kpts1, K0, K1, pose.R, pose.inliers, TrackingStatus.FEW_MATCHES, parallax,
+                              config)
+    X0 = triangulate(kpts0[pose.inliers], kpts1[pose.inliers], pose.T_0to1, K0, K1, 0.0)
+    ok = np.isfinite(X0).all(axis=1)
+    covariance = pose_covariance(X0[ok] @ pose.R.T + pose.t, kpts1[pose.inliers][ok], K1)
+    return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
+                          translation_observed=True, parallax_px=parallax)
+
+
+def _rotation_only(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray,
+                   inliers: np.ndarray, status: TrackingStatus, parallax: float,
+                   config: FrontEndConfig) -> Optional[MotionEstimate]:
+    if inliers.sum() < config.min_matches:
+        return None
+    rays = np.concatenate([normalize_keypoints(kpts0[inliers], K0), np.ones((int(inliers.sum()), 1))], axis=1) @ R.T
+    return MotionEstimate(status=status, T_0to1=make_se3(R, np.zeros(3)), inliers=inliers,
+                          covariance=rotation_covariance(rays, kpts1[inliers], K1), translation_observed=False,
+                          parallax_px=parallax)

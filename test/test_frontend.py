@@ -1,0 +1,359 @@
+"""SLAM front end: track identity, tracking status, recovery and metric scale on rendered sequences.
+
+The geometry is checked with an exact "oracle" matcher built from the sequence's depth and poses
+(shaped like the stfm matcher: image-0 keypoints on an 8-px grid), so that no learned weights are
+needed; the same checks run once on real SIFT matches, and once through the stfm Matcher itself.
+"""
+from __future__ import annotations
+
+import doctest
+import hashlib
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import stfm_core.frontend
+from stfm_core import InputError, Matcher, MatchResult
+from stfm_core.data.sequence import StereoFrame, render_sequence
+from stfm_core.data.synthetic import SyntheticConfig
+from stfm_core.frontend import (
+    UNOBSERVED_VARIANCE,
+    FrameResult,
+    FrontEnd,
+    FrontEndConfig,
+    SiftMatcher,
+    TrackingStatus,
+    covariance_in_parent_axes,
+)
+from stfm_core.frontend.motion import backproject, project
+from stfm_core.geometry import rotation_angle_deg, se3_inverse
+
+EXACT = SyntheticConfig(photometric=False, sensor_noise=False, depth_noise=False)
+# Small images: parallax thresholds scaled down, and a keyframe switch every few frames so that
+# track identity is tested across switches.
+SMALL = FrontEndConfig(min_parallax_px=4.0, keyframe_max_parallax_px=10.0, min_inliers=30, keyframe_min_inliers=60)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _image_key(image: np.ndarray) -> bytes:
+    return hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=16).digest() + repr(image.shape).encode()
+
+
+class OracleMatcher:
+    """Exact matches from ground truth for frames of known sequences (frames are recognised by
+    their pixels): keypoints0 on an 8-px grid of image 0 with valid depth, keypoints1 their
+    projections into image 1 where visible (in front, inside, not occluded per image-1 depth).
+    Images it does not know, or from different sequences, get no matches."""
+
+    def __init__(self, *sequences: Sequence[StereoFrame], grid_px: int = 8, border_px: int = 8) -> None:
+        self.frames = {_image_key(f.left): (s, f) for s, frames in enumerate(sequences) for f in frames}
+        self.grid_px, self.border_px = grid_px, border_px
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
+        a, b = self.frames.get(_image_key(image0)), self.frames.get(_image_key(image1))
+        if a is None or b is None or a[0] != b[0]:
+            return self._result(np.zeros((0, 2)), np.zeros((0, 2)))
+        f0, f1 = a[1], b[1]
+        h, w = f0.left_depth.shape
+        xs, ys = np.meshgrid(np.arange(self.border_px, w - self.border_px, self.grid_px),
+                             np.arange(self.border_px, h - self.border_px, self.grid_px))
+        k0 = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+        z0 = f0.left_depth[ys.ravel(), xs.ravel()].astype(np.float64)
+        k0, z0 = k0[z0 > 0], z0[z0 > 0]
+        T_0to1 = se3_inverse(f1.T_world_left) @ f0.T_world_left
+        X1 = backproject(k0, z0, f0.K) @ T_0to1[:3, :3].T + T_0to1[:3, 3]
+        k1 = project(X1, f1.K)
+        xi, yi = np.round(k1[:, 0]).astype(np.int64), np.round(k1[:, 1]).astype(np.int64)
+        inside = (X1[:, 2] > 0) & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        z1 = np.zeros(len(k1))
+        z1[inside] = f1.left_depth[yi[inside], xi[inside]]
+        visible = inside & (np.abs(z1 - X1[:, 2]) < 0.02 * X1[:, 2])
+        return self._result(k0[visible], k1[visible])
+
+    @staticmethod
+    def _result(k0: np.ndarray, k1: np.ndarray) -> MatchResult:
+        k0, k1 = k0.astype(np.float32), k1.astype(np.float32)
+        return MatchResult(k0, k1, np.ones(len(k0), np.float32), k0.copy(), k1.copy(), np.zeros(len(k0), np.float32))
+
+
+@pytest.fixture(scope="module")
+def small_sequence() -> list[StereoFrame]:
+    return render_sequence(3, 16, size=(160, 120), config=EXACT)
+
+
+@pytest.fixture(scope="module")
+def textured_sequence() -> list[StereoFrame]:
+    """Seed 7 has texture enough for SIFT (procedural textures are often smooth)."""
+    return render_sequence(7, 12, size=(320, 240), config=EXACT)
+
+
+def run(frontend: FrontEnd, frames: Sequence[StereoFrame], depth: bool = True) -> list[FrameResult]:
+    return [frontend.process(f.left, f.stamp_s, f.K, depth=f.left_depth if depth else None) for f in frames]
+
+
+def gt_pose(frames: Sequence[StereoFrame], i: int) -> np.ndarray:
+    """Pose of frame i in the first frame's camera (the front end's world)."""
+    return se3_inverse(frames[0].T_world_left) @ frames[i].T_world_left
+
+
+def track_reprojection_errors(frames: Sequence[StereoFrame], results: Sequence[FrameResult]) -> np.ndarray:
+    """Pixel distance between each reported track observation and the projection of the world
+    point the track started on (its keyframe pixel and that keyframe's true depth)."""
+    world: dict[int, np.ndarray] = {}
+    errors = []
+    for r in results:
+        frame = frames[r.frame_index]
+        for track_id, kf_px, px in zip(r.tracks.ids.tolist(), r.tracks.keyframe_pixels, r.tracks.pixels):
+            if track_id not in world:
+                kf = frames[r.keyframe_index]
+                z = kf.left_depth[int(round(kf_px[1])), int(round(kf_px[0]))]
+                X = backproject(kf_px[None].astype(np.float64), np.array([z]), kf.K)[0]
+                world[track_id] = kf.T_world_left[:3, :3] @ X + kf.T_world_left[:3, 3]
+            T_c_w = se3_inverse(frame.T_world_left)
+            X_c = T_c_w[:3, :3] @ world[track_id] + T_c_w[:3, 3]
+            errors.append(np.linalg.norm(project(X_c[None], frame.K)[0] - px))
+    return np.array(errors)
+
+
+def keyframes_per_track(results: Sequence[FrameResult]) -> dict[int, set[int]]:
+    spans: dict[int, set[int]] = {}
+    for r in results:
+        for track_id in r.tracks.ids.tolist():
+            spans.setdefault(track_id, set()).add(r.keyframe_index)
+    return spans
+
+
+# ---------------------------------------------------------------------------------------------
+# Track identity
+
+
+def test_track_ids_stay_on_one_world_point_across_keyframe_switches(small_sequence: list[StereoFrame]) -> None:
+    results = run(FrontEnd(OracleMatcher(small_sequence), SMALL), small_sequence)
+    assert all(r.status is TrackingStatus.VALID for r in results)
+    assert sum(r.is_keyframe for r in results) >= 4, "the test needs several keyframe switches"
+    for r in results:
+        assert len(np.unique(r.tracks.ids)) == len(r.tracks), "one observation per track and frame"
+    errors = track_reprojection_errors(small_sequence, results)
+    assert len(errors) > 2000
+    assert np.percentile(errors, 99) < 1.0, "a track id must keep pointing at the same world point"
+    spans = keyframes_per_track(results)
+    assert sum(len(s) >= 3 for s in spans.values()) >= 50, "ids must survive keyframe switches"
+    survivors = set.intersection(*(set(r.tracks.ids.tolist()) for r in results[1:]))
+    assert len(survivors) >= 20, "some tracks are seen in every frame"
+    ages = {i: a for r in results for i, a in zip(r.tracks.ids.tolist(), r.tracks.age.tolist())}
+    assert all(ages[i] == len(results) - 1 for i in survivors)
+
+
+def test_track_coordinates_velocity_and_depth_agree(small_sequence: list[StereoFrame]) -> None:
+    results = run(FrontEnd(OracleMatcher(small_sequence), SMALL), small_sequence)
+    K = small_sequence[0].K
+    for previous, r in zip(results[1:], results[2:]):
+        t = r.tracks
+        np.testing.assert_allclose(t.normalized * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]], t.pixels, atol=1e-3)
+        common, i_prev, i_now = np.intersect1d(previous.tracks.ids, t.ids, return_indices=True)
+        assert len(common) > 50
+        dt = r.stamp - previous.stamp
+        np.testing.assert_allclose(t.velocity[i_now] * dt, t.pixels[i_now] - previous.tracks.pixels[i_prev], atol=1e-3)
+        # Depth of each track in this camera from the ground truth depth map, where the point is not occluded.
+        depth_map = small_sequence[r.frame_index].left_depth
+        px = np.round(t.pixels).astype(int)
+        gt = depth_map[np.clip(px[:, 1], 0, 119), np.clip(px[:, 0], 0, 159)]
+        assert np.median(np.abs(t.depth - gt) / gt) < 0.01
+
+
+def test_sift_tracks_are_consistent_with_ground_truth(textured_sequence: list[StereoFrame]) -> None:
+    config = FrontEndConfig(min_parallax_px=4.0, keyframe_max_parallax_px=10.0)
+    results = run(FrontEnd(SiftMatcher(), config), textured_sequence)
+    assert all(r.status is TrackingStatus.VALID for r in results)
+    assert sum(r.is_keyframe for r in results) >= 3
+    errors = track_reprojection_errors(textured_sequence, results)
+    assert np.median(errors) < 1.0 and np.percentile(errors, 90) < 2.0
+    spans = keyframes_per_track(results)
+    assert sum(len(s) >= 2 for s in spans.values()) >= 50
+
+
+# ---------------------------------------------------------------------------------------------
+# Lost tracking and recovery
+
+
+def blank(frame: StereoFrame, value: int) -> np.ndarray:
+    return np.full_like(frame.left, value)
+
+
+def test_blank_frames_are_lost_and_tracking_resumes_with_the_same_ids(small_sequence: list[StereoFrame]) -> None:
+    frontend = FrontEnd(OracleMatcher(small_sequence), SMALL)
+    before = run(frontend, small_sequence[:6])
+    stamps = np.linspace(small_sequence[5].stamp_s, small_sequence[6].stamp_s, 5)[1:-1]
+    lost = [frontend.process(blank(small_sequence[0], 128 + i), s, small_sequence[0].K) for i, s in enumerate(stamps)]
+    after = run(frontend, small_sequence[6:])
+    for r in lost:
+        assert r.status is TrackingStatus.LOST and len(r.tracks) == 0 and not r.is_keyframe
+        np.testing.assert_array_equal(r.T_world_camera, before[-1].T_world_camera)
+        np.testing.assert_array_equal(np.diag(r.covariance), np.full(6, UNOBSERVED_VARIANCE))
+    assert all(r.status is TrackingStatus.VALID for r in after)
+    assert {r.segment for r in before + lost + after} == {0}, "the keyframe matched again: no re-initialisation"
+    assert len(set(before[-1].tracks.ids.tolist()) & set(after[0].tracks.ids.tolist())) > 50
+    for i, r in enumerate(after, start=6):
+        assert np.linalg.norm(r.T_world_camera[:3, 3] - gt_pose(small_sequence, i)[:3, 3]) < 1e-3
+
+
+def test_lost_in_a_new_place_reinitialises_with_a_new_keyframe(small_sequence: list[StereoFrame]) -> None:
+    elsewhere = render_sequence(1, 6, size=(160, 120), config=EXACT)  # another room
+    frontend = FrontEnd(OracleMatcher(small_sequence, elsewhere), SMALL)
+    before = run(frontend, small_sequence[:5])
+    t0 = small_sequence[4].stamp_s + 1.0
+    lost = frontend.process(blank(small_sequence[0], 0), t0, small_sequence[0].K)
+    after = [frontend.process(f.left, t0 + 1.0 + f.stamp_s, f.K, depth=f.left_depth) for f in elsewhere]
+    assert lost.status is TrackingStatus.LOST
+    assert after[0].status is TrackingStatus.LOST, "the old keyframe and the blank frame cannot match it"
+    assert all(r.status is TrackingStatus.VALID for r in after[1:])
+    assert [r.segment for r in after[1:]] == [1] * 5
+    assert after[1].keyframe_index == after[0].frame_index, "the last lost frame becomes the keyframe"
+    old_ids = {i for r in before for i in r.tracks.ids.tolist()}
+    assert min(after[1].tracks.ids) > max(old_ids), "ids are never reused"
+    # The new segment starts from the held pose; within it the poses are metric and right.
+    held = before[-1].T_world_camera
+    for i, r in enumerate(after[1:], start=1):
+        T_gt = se3_inverse(elsewhere[0].T_world_left) @ elsewhere[i].T_world_left
+        T_est = se3_inverse(held) @ r.T_world_camera
+        assert np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]) < 1e-3
+        assert r.metric_scale
+        # Where the new segment lies is unknown; its relative poses are known.
+        np.testing.assert_array_equal(np.diag(r.world_covariance), UNOBSERVED_VARIANCE)
+        assert np.all(np.diag(r.covariance) < 1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scale and pose
+
+
+@pytest.mark.parametrize("matcher", ["oracle", "sift"])
+def test_metric_scale_with_depth(matcher: str, small_sequence: list[StereoFrame],
+                                 textured_sequence: list[StereoFrame]) -> None:
+    frames = small_sequence if matcher == "oracle" else textured_sequence
+    frontend = FrontEnd(OracleMatcher(frames) if matcher == "oracle" else SiftMatcher(), SMALL)
+    results = run(frontend, frames)
+    tolerance = 1e-3 if matcher == "oracle" else 0.01  # metres, over a path of 0.3-0.5 m
+    for i, r in enumerate(results):
+        assert r.metric_scale and r.status is TrackingStatus.VALID
+        T_gt = gt_pose(frames, i)
+        assert np.linalg.norm(r.T_world_camera[:3, 3] - T_gt[:3, 3]) < tolerance
+        assert rotation_angle_deg(r.T_world_camera[:3, :3].T @ T_gt[:3, :3]) < 0.5
+        assert np.linalg.norm(gt_pose(frames, len(frames) - 1)[:3, 3]) > 0.25, "the camera must move"
+        cov = r.covariance
+        np.testing.assert_allclose(cov, cov.T)
+        if i > 0:
+            assert np.all(np.linalg.eigvalsh(cov) > 0) and np.all(np.sqrt(np.diag(cov)[:3]) < 0.01)
+            # Odometry uncertainty includes this frame's and accumulates over keyframes.
+            assert np.all(np.linalg.eigvalsh(r.world_covariance - cov) > -1e-12)
+    first, last = results[1].world_covariance, results[-1].world_covariance
+    assert np.trace(last[:3, :3]) > 2 * np.trace(first[:3, :3])
+
+
+def test_without_depth_poses_are_scale_free_and_consistent(small_sequence: list[StereoFrame]) -> None:
+    results = run(FrontEnd(OracleMatcher(small_sequence), SMALL), small_sequence, depth=False)
+    assert not any(r.metric_scale for r in results)
+    statuses = [r.status for r in results]
+    assert TrackingStatus.LOW_PARALLAX in statuses and TrackingStatus.LOST not in statuses
+    start = next(i for i, r in enumerate(results) if i > 0 and r.status is TrackingStatus.VALID)
+    for r in results[1:start]:
+        assert r.status is TrackingStatus.LOW_PARALLAX
+        np.testing.assert_array_equal(r.T_keyframe_camera[:3, 3], 0.0)
+        assert np.all(np.diag(r.covariance)[:3] == UNOBSERVED_VARIANCE) and np.all(np.diag(r.covariance)[3:] < 1e-3)
+    assert results[start].is_keyframe, "the first baseline initialises the segment"
+    np.testing.assert_allclose(np.linalg.norm(results[start].T_keyframe_camera[:3, 3]), 1.0)
+    # From there on the trajectory is the true one up to a single scale factor.
+    est = np.array([r.T_world_camera[:3, 3] for r in results[start:]])
+    gt = np.array([gt_pose(small_sequence, i)[:3, 3] for i in range(start, len(results))])
+    scale = float(np.sum(est * gt) / np.sum(est * est))
+    path = np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1))
+    assert np.max(np.linalg.norm(scale * est - gt, axis=1)) < 0.02 * path
+    for i, r in enumerate(results):
+        assert rotation_angle_deg(r.T_world_camera[:3, :3].T @ gt_pose(small_sequence, i)[:3, :3]) < 0.5
+
+
+# ---------------------------------------------------------------------------------------------
+# API
+
+
+def test_covariance_in_parent_axes_moves_position_and_rotation_like_a_right_perturbation() -> None:
+    rng = np.random.default_rng(0)
+    R, _ = cv2.Rodrigues(rng.normal(0, 0.5, 3))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rng.normal(0, 1, 3)
+    xi = rng.normal(0, 1e-5, 6)
+    dR, _ = cv2.Rodrigues(xi[3:])
+    exp_xi = np.eye(4)
+    exp_xi[:3, :3], exp_xi[:3, 3] = dR, xi[:3]  # exp(xi) to first order
+    perturbed = T @ exp_xi
+    rotation_about_parent, _ = cv2.Rodrigues(perturbed[:3, :3] @ R.T)
+    change = np.concatenate([perturbed[:3, 3] - T[:3, 3], rotation_about_parent.ravel()])
+    # A covariance of a single direction xi maps to one of the single direction `change`.
+    np.testing.assert_allclose(covariance_in_parent_axes(T, np.outer(xi, xi)), np.outer(change, change), atol=1e-15)
+
+
+def test_docstring_example_runs() -> None:
+    outcome = doctest.testmod(stfm_core.frontend, optionflags=doctest.ELLIPSIS)
+    assert outcome.attempted >= 5 and outcome.failed == 0
+
+
+def test_bad_input_raises_and_changes_nothing(small_sequence: list[StereoFrame]) -> None:
+    f = small_sequence
+    reference = run(FrontEnd(OracleMatcher(f), SMALL), f[:3])
+    frontend = FrontEnd(OracleMatcher(f), SMALL)
+    run(frontend, f[:2])
+    bad_calls = [
+        dict(image=f[2].left.astype(np.float32)),
+        dict(image=f[2].left[:, :, :2]),
+        dict(K=np.eye(3)[:2]),
+        dict(K=np.diag([-1.0, 1.0, 1.0])),
+        dict(depth=f[2].left_depth[:-1]),
+        dict(stamp=f[1].stamp_s),  # not after the previous frame
+        dict(stamp=float("nan")),
+    ]
+    for bad in bad_calls:
+        args = dict(image=f[2].left, stamp=f[2].stamp_s, K=f[2].K, depth=f[2].left_depth) | bad
+        with pytest.raises(InputError):
+            frontend.process(**args)
+    result = frontend.process(f[2].left, f[2].stamp_s, f[2].K, depth=f[2].left_depth)
+    assert result.frame_index == 2
+    np.testing.assert_array_equal(result.tracks.ids, reference[2].tracks.ids)
+    np.testing.assert_allclose(result.T_world_camera, reference[2].T_world_camera)
+
+
+def test_config_rejects_bad_values() -> None:
+    for bad in (dict(min_matches=3), dict(min_inliers=-1), dict(keyframe_min_overlap=1.5),
+                dict(ransac_confidence=1.0), dict(same_point_px=5.0, carry_radius_px=2.0), dict(min_parallax_px=None)):
+        with pytest.raises(InputError):
+            FrontEndConfig(**bad)
+
+
+def test_runs_on_the_stfm_matcher(lite_checkpoint: Path, small_sequence: list[StereoFrame]) -> None:
+    """The real Matcher plugs in unchanged (untrained weights: the matches mean nothing, the
+    plumbing is what is tested)."""
+    matcher = Matcher.from_pretrained(lite_checkpoint)
+    matcher.resize_long_side = None
+    matcher.match_threshold = 0.0  # an untrained model is unsure of everything; keep its matches
+    frontend = FrontEnd(matcher, SMALL)
+    results = run(frontend, small_sequence[:3])
+    assert results[1].num_matches > 0
+    for r in results:
+        assert isinstance(r.status, TrackingStatus)
+        n = len(r.tracks)
+        assert r.tracks.pixels.shape == (n, 2) and r.tracks.normalized.shape == (n, 2)
+        assert r.tracks.confidence.shape == (n,) and r.T_world_camera.shape == (4, 4) and r.covariance.shape == (6, 6)
+
+
+def test_matcher_must_have_match() -> None:
+    with pytest.raises(TypeError):
+        FrontEnd(object())  # type: ignore[arg-type]

@@ -1,0 +1,111 @@
+"""Training loop: a few real steps, exact resume, and DDP with two CPU processes (gloo)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from stfm_core.checkpoints import read_file
+from stfm_core.training import TrainConfig, Trainer
+from stfm_core.training.trainer import SeedDataset, StepSampler, lr_factor, sample_seed
+
+SMALL = dict(model="lite", width=160, height=120, batch_size=1, val_pairs=0, workers=0, warmup_steps=1,
+             precision="fp32", checkpoint_minutes=1e9)
+
+
+def params(state: dict) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in state.items() if "running_" not in k and "num_batches" not in k}
+
+
+def test_steps_change_the_weights_and_log(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    trainer = Trainer(TrainConfig(out_dir=str(tmp_path / "run"), max_steps=2, **SMALL))
+    before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    trainer.run()
+    after = trainer.net.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in params(before))
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert log[0].startswith("step,") and len(log) >= 3
+    saved = read_file(tmp_path / "run" / "model.pt")
+    assert saved["meta"]["steps"] == 2 and saved["meta"]["pairs_seen"] == 2
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    straight = Trainer(TrainConfig(out_dir=str(tmp_path / "a"), max_steps=3, **SMALL))
+    straight.run()
+    first = Trainer(TrainConfig(out_dir=str(tmp_path / "b"), max_steps=3, **SMALL))
+    first.train_step([next(first.loader())])  # one step, then a checkpoint and a "crash"
+    first.save()
+    resumed = Trainer(TrainConfig(out_dir=str(tmp_path / "b"), max_steps=3, **SMALL))
+    assert resumed.resume() and resumed.step == 1
+    resumed.run()
+    for k, v in params(straight.net.state_dict()).items():
+        torch.testing.assert_close(resumed.net.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+
+def test_sampler_splits_the_global_batch() -> None:
+    one = StepSampler(0, batch=1, accumulate=2, rank=0, world=1)
+    ranks = [StepSampler(0, batch=1, accumulate=1, rank=r, world=2) for r in (0, 1)]
+    it = iter(one)
+    single = [next(it) for _ in range(6)]
+    its = [iter(s) for s in ranks]
+    split = [next(its[i % 2]) for i in range(6)]
+    assert single == split == list(range(6))
+    assert len({sample_seed(i) for i in range(1000)}) == 1000
+
+
+def test_schedule_warms_up_and_decays() -> None:
+    assert lr_factor(0, 10, 100) == pytest.approx(0.1)
+    assert lr_factor(10, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(100, 10, 100) == pytest.approx(0.05)
+
+
+def test_photo_planes_mix(tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"p{i}.png"), (rng.random((120, 160, 3)) * 255).astype(np.uint8))
+    ds = SeedDataset(160, 120, str(tmp_path), photo_fraction=0.5)
+    names = [ds[i].name for i in range(12)]
+    assert any(n.startswith("photo-plane") for n in names) and not all(n.startswith("photo-plane") for n in names)
+
+
+DDP_SCRIPT = textwrap.dedent("""
+    import sys, torch
+    torch.set_num_threads(1)
+    from stfm_core.training.trainer import TrainConfig, Trainer, init_distributed
+    out, accumulate = sys.argv[1], int(sys.argv[2])
+    device = init_distributed()
+    cfg = TrainConfig(out_dir=out, max_steps=2, accumulate=accumulate, model="lite", width=160, height=120,
+                      batch_size=1, val_pairs=0, workers=0, warmup_steps=1, precision="fp32", checkpoint_minutes=1e9)
+    trainer = Trainer(cfg, device)
+    trainer.run()
+    torch.save(trainer.net.state_dict(), f"{out}/rank{trainer.rank}.pt")
+""")
+
+
+def test_ddp_two_processes_match_one_process(tmp_path: Path) -> None:
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT)
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                          "--master_port", "29517", str(script), str(tmp_path / "ddp"), "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    single = subprocess.run([sys.executable, str(script), str(tmp_path / "single"), "2"], capture_output=True,
+                            text=True, timeout=300)
+    assert single.returncode == 0, single.stderr[-3000:]
+    r0 = params(torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True))
+    r1 = params(torch.load(tmp_path / "ddp" / "rank1.pt", weights_only=True))
+    one = params(torch.load(tmp_path / "single" / "rank0.pt", weights_only=True))
+    initial = params(Trainer(TrainConfig(out_dir=str(tmp_path / "init"), **SMALL)).net.state_dict())
+    assert any(not torch.equal(initial[k], one[k]) for k in one)  # training moved the weights
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), f"ranks differ at {k}"
+        torch.testing.assert_close(r0[k], one[k], rtol=1e-4, atol=1e-6, msg=k)
