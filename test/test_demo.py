@@ -1,11 +1,10 @@
 """The main job's parts: the bag player over DDS, the weights fallback, and a small end-to-end run.
 
-`make demo` itself (20 frames at 320x240) takes about a minute; here it runs on 3 frames at 160x120.
+`make demo` itself (20 frames at 320x240) takes about a minute; here it runs on 3 frames at 96x72.
 """
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import threading
@@ -103,12 +102,11 @@ def test_fallback_while_the_embedded_weights_are_missing(lite_teacher_checkpoint
 def test_demo_end_to_end_on_a_small_sequence(lite_checkpoint, tmp_path):
     """The main job, small: render, node + player over DDS, replay, agreement, pictures."""
     out = tmp_path / "demo"
-    env = {**os.environ, "ROS_DOMAIN_ID": ""}  # the demo picks its own
     result = subprocess.run(
         [sys.executable, "-m", "stfm_ros.demo", "--out", str(out), "--frames", "3", "--size", "96x72",
          "--fps", str(FPS), "--weights", str(lite_checkpoint), "-p", "match_threshold=0.0", "-p", "min_inliers=5",
          "-p", "resize_long_side=96", "--timeout", "30"],
-        capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
+        capture_output=True, text=True, timeout=120, cwd=REPO)  # it picks its own ROS_DOMAIN_ID
     assert result.returncode == 0, result.stdout + result.stderr
     text = result.stdout
     assert "[4/4]" in text and "the two agree" in text and "3 image0/image1 pairs matched" in text

@@ -217,6 +217,11 @@ class TextureAtlas:
         mirrored repeat); footprint: (...) level-0 texels covered by one pixel. Returns (3, ...) uint8
         RGB planes.
         """
+        # Grazing rays can give NaN / inf coordinates and footprints; such texels read texel 0, level 0
+        # instead of indexing out of bounds.
+        footprint = np.nan_to_num(footprint, nan=1.0, posinf=1.0, neginf=1.0)
+        u = np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0)
+        v = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
         level = (np.log2(np.maximum(footprint, np.float32(1.0))) + np.float32(0.5)).astype(np.intp)
         np.minimum(level, MIP_LEVELS - 1, out=level)
         inv_step = np.take(_LEVEL_INV_STEP, level)
