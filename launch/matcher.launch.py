@@ -2,6 +2,8 @@
 
     ros2 launch stfm_ros matcher.launch.py image0:=/left/image_rect image1:=/right/image_rect \
         camera_info0:=/left/camera_info camera_info1:=/right/camera_info mode:=student
+    ros2 launch stfm_ros matcher.launch.py mode:=frontend weights:=sift image:=/camera/image_rect \
+        camera_info:=/camera/camera_info odom_frame:=camera_odom
 """
 
 import os
@@ -12,7 +14,8 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-INPUTS = ("image0", "image1", "camera_info0", "camera_info1", "depth0", "depth1")
+# student / teacher inputs, then the frontend mode's single camera
+INPUTS = ("image0", "image1", "camera_info0", "camera_info1", "depth0", "depth1", "image", "camera_info", "depth")
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -20,8 +23,9 @@ def generate_launch_description() -> LaunchDescription:
     arguments = [DeclareLaunchArgument(name, default_value=name, description=f"topic remapped to {name}")
                  for name in INPUTS]
     arguments += [
-        DeclareLaunchArgument("mode", default_value="student", description="student | teacher"),
-        DeclareLaunchArgument("weights", default_value="", description="checkpoint path ('' = embedded)"),
+        DeclareLaunchArgument("mode", default_value="student", description="student | teacher | frontend"),
+        DeclareLaunchArgument("weights", default_value="", description="checkpoint path ('' = embedded, sift = SIFT)"),
+        DeclareLaunchArgument("odom_frame", default_value="odom", description="frontend: frame_id of odometry"),
         DeclareLaunchArgument("params_file", default_value=config, description="parameter file"),
     ]
     node = Node(
@@ -30,7 +34,8 @@ def generate_launch_description() -> LaunchDescription:
         name="matcher_node",
         output="screen",
         parameters=[LaunchConfiguration("params_file"),
-                    {"mode": LaunchConfiguration("mode"), "weights": LaunchConfiguration("weights")}],
+                    {"mode": LaunchConfiguration("mode"), "weights": LaunchConfiguration("weights"),
+                     "odom_frame": LaunchConfiguration("odom_frame")}],
         remappings=[(name, LaunchConfiguration(name)) for name in INPUTS],
     )
     return LaunchDescription([*arguments, node])

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Optional, Union
 
 import numpy as np
 
 from stfm_core import Matcher
 from stfm_core.errors import InputError
+from stfm_core.frontend import SiftMatcher
 from stfm_core.geometry import RelativePose, estimate_pose_pnp, estimate_relative_pose, se3_inverse
 
 from .conversions import camera_info_to_K, depth_to_metres, image_to_matcher_input, match_dtype, stamp_to_ns
@@ -29,6 +30,9 @@ from .problems import InputProblem, ProblemKind
 # Translation variance (m^2) published when only the direction of the translation is known (the
 # student's essential matrix has no scale): large enough that any fusion ignores the magnitude.
 UNKNOWN_SCALE_VARIANCE = 1e6
+
+# What a node runs: the stfm model, or OpenCV SIFT (``weights: sift``) as a classical baseline.
+AnyMatcher = Union[Matcher, SiftMatcher]
 
 
 @dataclass(frozen=True)
@@ -49,8 +53,11 @@ class PipelineSettings:
     ransac_confidence: float = 0.99999
     min_inliers: int = 15
 
-    def apply_to(self, matcher: Matcher) -> None:
-        """Set the live matcher attributes (validated by the matcher; raises InputError)."""
+    def apply_to(self, matcher: AnyMatcher) -> None:
+        """Set the live matcher attributes (validated by the matcher; raises InputError). Other
+        pair matchers (SiftMatcher) have none of these settings and are left as they are."""
+        if not isinstance(matcher, Matcher):
+            return
         for name in ("match_threshold", "window_size", "border_rm", "max_matches", "resize_long_side"):
             if getattr(matcher, name) != getattr(self, name):
                 setattr(matcher, name, getattr(self, name))
@@ -196,7 +203,7 @@ class MatchingPipeline:
     a node can swap weights or change thresholds from another thread without locks.
     """
 
-    def __init__(self, matcher: Matcher, settings: PipelineSettings = PipelineSettings()) -> None:
+    def __init__(self, matcher: AnyMatcher, settings: PipelineSettings = PipelineSettings()) -> None:
         self.matcher = matcher
         self.settings = settings
 
@@ -242,8 +249,8 @@ class MatchingPipeline:
 
 def decode_pair(inputs: PairMessages, need_depth: bool) -> DecodedPair:
     """Messages -> numpy. Raises InputProblem for an image or depth that cannot be used."""
-    image0 = _decode(image_to_matcher_input, inputs.image0, "image0")
-    image1 = _decode(image_to_matcher_input, inputs.image1, "image1")
+    image0 = decode_message(image_to_matcher_input, inputs.image0, "image0")
+    image1 = decode_message(image_to_matcher_input, inputs.image1, "image1")
     problems: list[Problem] = []
     if image0.shape[:2] != image1.shape[:2]:
         problems.append(Problem(
@@ -253,8 +260,8 @@ def decode_pair(inputs: PairMessages, need_depth: bool) -> DecodedPair:
         ))
     depth0 = depth1 = None
     if need_depth:
-        depth0 = _decode_depth(inputs.depth0, image0, "depth0", problems)
-        depth1 = _decode_depth(inputs.depth1, image1, "depth1", problems)
+        depth0 = decode_depth(inputs.depth0, image0, "depth0", problems)
+        depth1 = decode_depth(inputs.depth1, image1, "depth1", problems)
     K0, K1 = camera_info_to_K(inputs.camera_info0), camera_info_to_K(inputs.camera_info1)
     return DecodedPair(
         stamp_ns=stamp_to_ns(inputs.image0.header.stamp),
@@ -263,17 +270,20 @@ def decode_pair(inputs: PairMessages, need_depth: bool) -> DecodedPair:
     )
 
 
-def _decode(decoder: Any, msg: Any, name: str) -> Any:
+def decode_message(decoder: Any, msg: Any, name: str) -> Any:
+    """decoder(msg), an InputProblem from it prefixed with the input's name."""
     try:
         return decoder(msg)
     except InputProblem as exc:
         raise InputProblem(exc.kind, f"{name}: {exc}") from exc
 
 
-def _decode_depth(msg: Optional[Any], image: np.ndarray, name: str, problems: list[Problem]) -> np.ndarray:
+def decode_depth(msg: Optional[Any], image: np.ndarray, name: str, problems: list[Problem]) -> np.ndarray:
+    """Depth message -> (H, W) float32 metres registered to ``image`` (0 = invalid); NaN/inf pixels
+    are appended to ``problems`` as a notice. Raises InputProblem when missing or of another size."""
     if msg is None:
         raise InputProblem(ProblemKind.DEPTH_MISSING, f"teacher mode needs {name}, none was given")
-    depth = _decode(depth_to_metres, msg, name)
+    depth = decode_message(depth_to_metres, msg, name)
     if depth.metres.shape != image.shape[:2]:
         raise InputProblem(
             ProblemKind.DEPTH_SIZE_MISMATCH,

@@ -1,0 +1,196 @@
+"""The front-end pipeline shared by the node's frontend mode and the bag replay.
+
+    image (+ depth, by ApproximateTimeSync) + the latest camera_info -> FrameMessages
+        -> decode -> stfm_core.frontend.FrontEnd.process -> FrameRecord
+
+No rclpy and no node state: inputs are duck-typed messages (rclpy or rosbags), outputs are plain
+dataclasses; ``messages.py`` turns a FrameRecord into the ``tracks``, ``odometry`` and
+``keyframe_pose`` messages.
+
+Time: a frame whose stamp is not after the previous frame's (a bag played again, a simulator
+restarted) starts the front end over (``FrameRecord.reset``) instead of being refused forever.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Optional
+
+import numpy as np
+
+from stfm_core.errors import InputError
+from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, TrackingStatus
+from stfm_core.frontend.types import MatchLike
+
+from .conversions import camera_info_to_K, image_to_matcher_input, stamp_to_ns
+from .pipeline import AnyMatcher, PipelineSettings, Problem, decode_depth, decode_message
+from .problems import InputProblem, ProblemKind
+from .sync import ApproximateTimeSync, UnmatchedCallback
+
+FRAME_STREAMS = ("image",)
+FRAME_STREAMS_WITH_DEPTH = ("image", "depth")
+
+
+@dataclass
+class FrameMessages:
+    """The input messages of one frame; depth only when the front end is given depth."""
+
+    image: Any
+    camera_info: Optional[Any] = None
+    depth: Optional[Any] = None
+
+
+class FrameAssembler:
+    """Frames of one camera as the node and the replay form them: ``image`` (+ ``depth`` within
+    the sync slop, when ``use_depth``) with the latest ``camera_info`` at that moment."""
+
+    def __init__(self, use_depth: bool, slop_s: float, queue_size: int,
+                 on_unmatched: Optional[UnmatchedCallback] = None) -> None:
+        self.streams = FRAME_STREAMS_WITH_DEPTH if use_depth else FRAME_STREAMS
+        self.sync = ApproximateTimeSync(len(self.streams), slop_s, queue_size, on_unmatched)
+        self.camera_info: Optional[Any] = None
+
+    def add(self, role: str, msg: Any) -> Optional[FrameMessages]:
+        """role: ``camera_info`` (kept) or one of ``streams``; returns a frame once one is complete."""
+        if role == "camera_info":
+            self.camera_info = msg
+            return None
+        synced = self.sync.add(self.streams.index(role), stamp_to_ns(msg.header.stamp), msg)
+        if synced is None:
+            return None
+        return FrameMessages(image=synced[0], camera_info=self.camera_info,
+                             depth=synced[1] if len(synced) > 1 else None)
+
+    def unmatched(self) -> dict[str, int]:
+        return dict(zip(self.streams, self.sync.stats.unmatched))
+
+
+@dataclass(frozen=True)
+class FrameTimings:
+    """Seconds spent on one frame: decoding the messages, in the matcher (once per match the front
+    end asked for) and in the front end's own geometry (RANSAC, PnP, track bookkeeping)."""
+
+    decode_s: float
+    match_s: float
+    geometry_s: float
+
+    @property
+    def total_s(self) -> float:
+        return self.decode_s + self.match_s + self.geometry_s
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """What the pipeline found for one frame. stamp_ns / frame_id: the image header's (the camera
+    frame). reset: the front end started over before this frame (its stamp was not after the
+    previous frame's). problems: notices that did not stop the frame (NaN depth pixels)."""
+
+    stamp_ns: int
+    frame_id: str
+    result: FrameResult
+    reset: bool
+    problems: tuple[Problem, ...]
+    timings: FrameTimings
+
+
+@dataclass(frozen=True)
+class TrackingState:
+    """What a FrontEndPipeline has done since it was made, for /diagnostics and the replay summary.
+    Replaced whole after every frame, so another thread may read it without a lock.
+
+    status_counts: frames per TrackingStatus (index = its value); keyframes: frames reported as
+    keyframes (each segment's first frame included); status, segment, track_count, metric_scale:
+    of the last frame (None / 0 before the first)."""
+
+    frames: int = 0
+    keyframes: int = 0
+    resets: int = 0
+    status_counts: tuple[int, ...] = (0,) * len(TrackingStatus)
+    status: Optional[TrackingStatus] = None
+    segment: int = 0
+    track_count: int = 0
+    metric_scale: Optional[bool] = None
+
+    def count(self, status: TrackingStatus) -> int:
+        return self.status_counts[status]
+
+    def after(self, result: FrameResult) -> "TrackingState":
+        counts = list(self.status_counts)
+        counts[result.status] += 1
+        return replace(self, frames=self.frames + 1, keyframes=self.keyframes + int(result.is_keyframe),
+                       status_counts=tuple(counts), status=result.status, segment=result.segment,
+                       track_count=len(result.tracks), metric_scale=result.metric_scale)
+
+
+class _TimedMatcher:
+    """Forwards ``match`` to ``inner`` and adds up the seconds it took (the front end may match a
+    frame twice: against its keyframe, then against the last lost frame)."""
+
+    def __init__(self, inner: AnyMatcher) -> None:
+        self.inner = inner
+        self.seconds = 0.0
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchLike:
+        start = time.perf_counter()
+        try:
+            return self.inner.match(image0, image1, depth0, depth1)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+
+class FrontEndPipeline:
+    """decode -> FrontEnd.process, one frame at a time, in time order.
+
+    ``matcher``, ``config`` (FrontEndConfig) and ``match_settings`` (the stfm matcher's live
+    settings; its pose settings do not apply) may be replaced between calls from another thread:
+    each call applies them once, before its frame, so a node can swap weights or change
+    thresholds without locks and without losing the tracks. Not for concurrent ``process`` calls.
+    """
+
+    def __init__(self, matcher: AnyMatcher, config: FrontEndConfig = FrontEndConfig(),
+                 match_settings: PipelineSettings = PipelineSettings()) -> None:
+        self.matcher = matcher
+        self.config = config
+        self.match_settings = match_settings
+        self.state = TrackingState()
+        self._timed = _TimedMatcher(matcher)
+        self._frontend = FrontEnd(self._timed, config)
+        self._last_stamp_ns: Optional[int] = None
+
+    def process(self, inputs: FrameMessages) -> FrameRecord:
+        """Track one frame. Raises InputProblem when it cannot be used (the tracking state is then
+        as before, apart from a reset for a stamp that went back)."""
+        start = time.perf_counter()
+        image = decode_message(image_to_matcher_input, inputs.image, "image")
+        problems: list[Problem] = []
+        depth = None if inputs.depth is None else decode_depth(inputs.depth, image, "depth", problems)
+        K = camera_info_to_K(inputs.camera_info)
+        if K is None:
+            raise InputProblem(ProblemKind.CAMERA_INFO_MISSING, "frame skipped: the front end needs K, and "
+                               "camera_info is missing or has no usable K (all zero?)")
+        stamp_ns = stamp_to_ns(inputs.image.header.stamp)
+        decoded = time.perf_counter()
+
+        matcher = self.matcher
+        self.match_settings.apply_to(matcher)
+        self._timed.inner, self._timed.seconds = matcher, 0.0
+        self._frontend.config = self.config
+        reset = self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns
+        if reset:
+            self._frontend.reset()
+            self._last_stamp_ns = None
+            self.state = replace(self.state, resets=self.state.resets + 1)
+        try:
+            result = self._frontend.process(image, stamp_ns * 1e-9, K, depth)
+        except InputError as exc:
+            raise InputProblem(ProblemKind.MATCHER_ERROR, f"the front end rejected the frame: {exc}") from exc
+        tracked = time.perf_counter()
+        self._last_stamp_ns = stamp_ns
+        self.state = self.state.after(result)
+        match_s = self._timed.seconds
+        return FrameRecord(stamp_ns=stamp_ns, frame_id=str(inputs.image.header.frame_id), result=result, reset=reset,
+                           problems=tuple(problems),
+                           timings=FrameTimings(decode_s=decoded - start, match_s=match_s,
+                                                geometry_s=max(tracked - decoded - match_s, 0.0)))
