@@ -1,15 +1,17 @@
-"""`stfm-replay`: match the image pairs of a recorded rosbag2 bag offline, without ROS DDS.
+"""`stfm-replay`: match the image pairs of a recorded rosbag2 bag offline, without ROS DDS, or
+run the node's SLAM front end on one camera of it.
 
     IN_BAG --rosbags--> messages --ApproximateTimeSync--> PairMessages --MatchingPipeline--> PairResult
         --messages.py builders--> rclpy messages --serialize_message--> CDR --rosbags Writer--> OUT_BAG
+    (--frontend: --FrameAssembler--> FrameMessages --FrontEndPipeline--> FrameRecord --> the same way out)
 
 Everything between reading and writing is the node's own code (the same synchroniser class and
-stream order, the same pipeline, the same parameter table and the same message builders), so the
-``matches`` and ``relative_pose`` messages in OUT_BAG are byte for byte what ``matcher_node``
-publishes for the same input, once the CDR alignment padding (uninitialised in rclpy's
-serialisation, zeroed here) is zeroed on both sides: see canonical_cdr. Two differences, both because a bag is not a live stream: every
-synchronised pair is matched (the node drops pairs while it is busy), and each output is stamped
-in the bag with the receive time of the message that completed its pair.
+stream order, the same pipelines, the same parameter table and the same message builders), so the
+messages in OUT_BAG are byte for byte what ``matcher_node`` publishes for the same input, once
+the CDR alignment padding (uninitialised in rclpy's serialisation, zeroed here) is zeroed on both
+sides: see canonical_cdr. Two differences, both because a bag is not a live stream: every
+synchronised pair (frame) is processed (the node drops inputs while it is busy), and each output
+is stamped in the bag with the receive time of the message that completed its pair (frame).
 
 Pairs: by default image0/image1 (+ depth0/depth1 in teacher mode) synchronised as in the node,
 with the latest camera_info of each camera. With ``--sequence``, consecutive frames of camera 0
@@ -30,8 +32,8 @@ reports pose AUC@5/10/20 deg of max(rotation error, translation angle) and the m
 Bad input: a missing topic, an unreadable or truncated bag, or an existing output path (unless
 --overwrite) stops the replay with one message and exit code 2. The output is written under a
 temporary name next to OUT_BAG and moved into place only when complete. A message that cannot be
-deserialised, or a pair the pipeline rejects (wrong encoding, truncated data, ...), is skipped and
-counted in the summary.
+deserialised, or a pair (frame) the pipeline rejects (wrong encoding, truncated data, no K for the
+front end, ...), is skipped and counted in the summary.
 """
 
 from __future__ import annotations
@@ -104,7 +106,8 @@ TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 TF_TOPICS = ("/tf", "/tf_static")
 AUC_THRESHOLDS_DEG = (5.0, 10.0, 20.0)
 POSE_PROBLEMS = frozenset({ProblemKind.CAMERA_INFO_MISSING, ProblemKind.POSE_FAILED})  # matched, no pose
-PAIR_OUTPUTS = {"matches": "sensor_msgs/msg/PointCloud2", "relative_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
+PAIR_OUTPUTS = {"matches": "sensor_msgs/msg/PointCloud2",
+                "relative_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 FRONTEND_OUTPUTS = {"tracks": "sensor_msgs/msg/PointCloud2", "odometry": "nav_msgs/msg/Odometry",
                     "keyframe_pose": "geometry_msgs/msg/PoseWithCovarianceStamped"}
 
@@ -831,7 +834,8 @@ class FrontEndSummary(BagSummary):
                        f"{scale} at the end" + (f", {state.resets} reset(s) (time went back)" if state.resets else ""))
             n = np.asarray(self.track_counts)
             ms = {stage: 1e3 * float(np.mean(v)) for stage, v in self.stage_seconds.items()}
-            out.append(f"  tracks per frame: mean {n.mean():.0f}, median {np.median(n):.0f}, min {n.min()}, max {n.max()}")
+            out.append(f"  tracks per frame: mean {n.mean():.0f}, median {np.median(n):.0f}, min {n.min()}, "
+                       f"max {n.max()}")
             out.append(f"  time per frame: mean {1e3 * np.mean(self.seconds):.0f} ms, median "
                        f"{1e3 * np.median(self.seconds):.0f} ms (decode {ms['decode']:.1f}, match {ms['match']:.0f}, "
                        f"geometry {ms['geometry']:.1f} ms)")
@@ -1153,7 +1157,8 @@ def options_from_args(args: argparse.Namespace) -> ReplayOptions:
                     gt_tf=tuple(args.gt_tf) if args.gt_tf else None,
                     image=args.image, camera_info=args.camera_info, depth=args.depth)
     mode = "frontend" if args.frontend else (args.mode or "student")
-    config = replay_config(mode, args.weights, args.device, overrides, frontend_depth=bool(args.frontend and args.depth))
+    config = replay_config(mode, args.weights, args.device, overrides,
+                           frontend_depth=bool(args.frontend and args.depth))
     return ReplayOptions(in_bag=args.in_bag, out_bag=args.out_bag, topics=topics, config=config,
                          sequence=args.sequence, frontend=args.frontend, copy_inputs=args.copy_inputs,
                          overwrite=args.overwrite, storage=args.storage, namespace=args.namespace,
