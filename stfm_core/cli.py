@@ -10,6 +10,9 @@ COMMANDS = {
     "train": ("stfm_core.training.cli", "train the RGB-D teacher or the distilled student"),
     "eval": ("stfm_core.evaluation.cli", "evaluate matchers on real data sets (pose / homography protocols)"),
     "match": ("stfm_core.match_cli", "match two images and draw the matches"),
+    # ROS-side commands are found by module name, so stfm_core itself imports nothing from ROS
+    "render-bag": ("stfm_ros.bag_render", "render a synthetic RGB-D stereo sequence into a rosbag2 bag"),
+    "replay": ("stfm_ros.replay", "match the image topics of a bag and write the results to a new bag"),
 }
 
 

@@ -179,6 +179,9 @@ def mqd_loss(
     return loss / 2.0
 
 
+ATTENTION_WEIGHT_CAP = 10.0
+
+
 def attentive_loss(
     expec_f_student: Tensor,
     expec_f_teacher: Tensor,
@@ -202,6 +205,13 @@ def attentive_loss(
     lambda_3 = 0.25 lost its meaning and the gradient clip swallowed every other loss. The relative
     attention between matches, which is what the paper motivates, is unchanged.
 
+    Each weight is also capped at ATTENTION_WEIGHT_CAP times that of the median match (then all are
+    renormalised to mean 1). Uncapped, one very certain
+    teacher match (sigma_t at the 1e-3 floor among stds of ~0.1) took a weight near M, its gradient
+    dominated the batch, the 0.5 gradient clip then shrank every other term, and a distillation run
+    collapsed (measured here: gradient norm 30 -> 1.5e3 and the coarse loss back to its initial 3.45
+    between steps 130 and 230, while the same run without this term converged).
+
     The released code computes ``(std1**2 + tmp) / 2. * std2**2``, which by Python precedence is
     ((sigma_s^2 + dmu^2) / 2) * sigma_t^2: with stds detached its gradient is an l2 pull weighted UP
     by the teacher's uncertainty, the opposite of the paper's intent. We follow the paper.
@@ -215,7 +225,8 @@ def attentive_loss(
     mu_t = expec_f_teacher[correct, :2].detach()
     sigma_t = expec_f_teacher[correct, 2].detach().clamp_min(1e-3)
     inverse_var = sigma_t.pow(-2)
-    weight = inverse_var / inverse_var.mean()
+    weight = (inverse_var / inverse_var.median()).clamp(max=ATTENTION_WEIGHT_CAP)
+    weight = weight / weight.mean()
     return (weight * (mu_s - mu_t).pow(2).sum(-1) / 2.0).mean()
 
 

@@ -246,9 +246,9 @@ def test_attentive_clamps_teacher_std() -> None:
     teacher = [row[:] for row in TEACHER_F]
     teacher[1][2] = 1e-5  # a very peaked teacher heatmap counts as sigma_t = 1e-3
     teacher[1][:2] = [0.8, 0.9]
-    inv = [4.0, 1e6]
-    mean = sum(inv) / 2
-    close(attentive_loss(t(STUDENT_F), t(teacher), t(ATT_GT)), (inv[0] / mean * 0.05 / 2 + inv[1] / mean * 0.25 / 2) / 2)
+    # 1/sigma^2 = (4, 1e6); relative to the (lower) median 4: (1, 2.5e5) -> capped (1, 10) -> mean 1: /5.5
+    w0, w1 = 1 / 5.5, 10 / 5.5
+    close(attentive_loss(t(STUDENT_F), t(teacher), t(ATT_GT)), (w0 * 0.05 / 2 + w1 * 0.25 / 2) / 2)
 
 
 def test_attentive_gradient_routing() -> None:
@@ -322,3 +322,18 @@ def test_half_precision_inputs_are_promoted() -> None:
     loss = focal_coarse_loss(torch.tensor(wrong, dtype=torch.bfloat16), t(EYE))
     assert torch.isfinite(loss)
     close(loss, float(focal_coarse_loss(t(wrong), t(EYE))), tol=1e-3)  # fp32 vs fp64 clamp
+
+
+def test_attentive_caps_the_weight_of_one_very_certain_match() -> None:
+    from stfm_core.losses import ATTENTION_WEIGHT_CAP
+    n = 100
+    student = torch.zeros(n, 3)
+    student[:, 0] = 0.1  # every match is 0.1 off the teacher in x
+    teacher = torch.zeros(n, 3)
+    teacher[:, 2] = 0.1
+    teacher[0, 2] = 1e-3  # one peaked teacher heatmap: uncapped it would take 99% of the total weight
+    gt = torch.zeros(n, 2)
+    student.requires_grad_(True)
+    attentive_loss(student, teacher, gt).backward()
+    grads = student.grad[:, 0]
+    assert float(grads[0] / grads[1]) == pytest.approx(ATTENTION_WEIGHT_CAP)  # not 1e4, the 1/sigma^2 ratio

@@ -107,12 +107,16 @@ class STFMNet(nn.Module):
                window_size: int) -> Tensor:
         """Fine expectation at the given coarse matches (M,) -> expec_f (M, 3)."""
         if b_ids.numel() == 0:
-            return feats.feat_f0.new_zeros((0, 3))
+            return feats.feat_f0.new_zeros((0, 3), dtype=torch.float32)
         stride = feats.feat_f0.shape[2] // feats.shape0_c[0]
-        win0, win1 = self.fine_preprocess(feats.feat_f0, feats.feat_f1, feats.feat_c0, feats.feat_c1, b_ids, i_ids,
-                                          j_ids, feats.shape0_c[1], feats.shape1_c[1], stride, window_size)
-        win0, win1 = self.loftr_fine(win0, win1)
-        return expectation(win0, win1)
+        # Always fp32: in bf16 the backward of the 25-way heatmap expectation was off by 1e4 (gradient norm
+        # 469 vs 0.01 in fp32 for the same batch), which drowned the coarse losses; the fine level is cheap.
+        with torch.autocast(feats.feat_f0.device.type, enabled=False):
+            win0, win1 = self.fine_preprocess(feats.feat_f0.float(), feats.feat_f1.float(), feats.feat_c0.float(),
+                                              feats.feat_c1.float(), b_ids, i_ids, j_ids, feats.shape0_c[1],
+                                              feats.shape1_c[1], stride, window_size)
+            win0, win1 = self.loftr_fine(win0, win1)
+            return expectation(win0, win1)
 
     def forward(self, image0: Tensor, image1: Tensor, mask0: Optional[Tensor] = None, mask1: Optional[Tensor] = None,
                 *, match_threshold: Optional[float] = None, border_rm: Optional[int] = None,
