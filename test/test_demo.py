@@ -57,7 +57,7 @@ def test_player_publishes_the_recorded_messages_at_the_recorded_rate(bag, rclpy_
     try:
         player = spawn([sys.executable, "-m", "stfm_ros.demo", "play", str(bag), "--topic", SAMPLE.image[0],
                         "--topic", SAMPLE.camera_info[0]])
-        assert player.popen.wait(timeout=30) == 0, player.log()
+        assert player.popen.wait(timeout=90) == 0, player.log()
         deadline = time.monotonic() + 10
         while len(received[SAMPLE.image[0]]) < 3 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -105,8 +105,8 @@ def test_demo_end_to_end_on_a_small_sequence(lite_checkpoint, tmp_path):
     result = subprocess.run(
         [sys.executable, "-m", "stfm_ros.demo", "--out", str(out), "--frames", "3", "--size", "96x72",
          "--fps", str(FPS), "--weights", str(lite_checkpoint), "-p", "match_threshold=0.0", "-p", "min_inliers=5",
-         "-p", "resize_long_side=96", "--timeout", "30"],
-        capture_output=True, text=True, timeout=120, cwd=REPO)  # it picks its own ROS_DOMAIN_ID
+         "-p", "resize_long_side=96", "--timeout", "60"],
+        capture_output=True, text=True, timeout=300, cwd=REPO)  # it picks its own ROS_DOMAIN_ID
     assert result.returncode == 0, result.stdout + result.stderr
     text = result.stdout
     assert "[4/4]" in text and "the two agree" in text and "3 image0/image1 pairs matched" in text

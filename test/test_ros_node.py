@@ -218,6 +218,8 @@ def test_pair_gives_matches(student):
     for name, size in (("x0", WIDTH), ("y0", HEIGHT), ("x1", WIDTH), ("y1", HEIGHT)):
         assert np.all((matches[name] >= 0) & (matches[name] < size)), name
     assert np.all(np.diff(matches["confidence"]) <= 0)  # strongest first
+    # the pair counts as processed once its pose is done, which comes after its matches are published
+    peer.wait_count_above("processed_total", 0)
     diagnostics = peer.next_diagnostics()
     assert int(diagnostics["processed_total"]) >= 1 and "lite_student.pt" in diagnostics["model"]
     assert float(diagnostics["last_latency_ms"]) > 0
