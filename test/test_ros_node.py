@@ -429,7 +429,8 @@ def test_teacher_without_depth_is_counted(teacher):
 def test_rendered_pair_with_known_pose(spawn, rclpy_context, rendered_pair, embedded_student, stated_pose_error):
     """Through the node with its default (embedded) weights: matches and a pose within the stated error."""
     pair = rendered_pair
-    with running_node(spawn, rclpy_context, "accuracy", ("image0", "image1")) as (peer, _):
+    # reliable inputs: best-effort Fast DDS drops fragmented 320x240 images under load (see README)
+    with running_node(spawn, rclpy_context, "accuracy", ("image0", "image1"), "-p", "qos:=reliable") as (peer, _):
         images = {"image0": numpy_to_image(pair.image0, "rgb8"), "image1": numpy_to_image(pair.image1, "rgb8")}
         # A first pair makes sure camera_info (its own topic, no ordering with the images) has arrived.
         first = peer.publish(images, K0=pair.K0, K1=pair.K1)
