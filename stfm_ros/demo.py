@@ -583,7 +583,9 @@ def run_demo(args: argparse.Namespace) -> int:
                     gt_pose1=SAMPLE.gt_pose[1])
     inputs = {role: topic for role, (topic, _) in topics.roles().items() if not role.startswith("gt_")}
     gt = read_ground_truth(bag, topics, tolerance_ns=1_000_000)
-    params = ["-p", f"mode:={weights.mode}", "-p", f"weights:={weights.weights}", "-p", "qos:=reliable",
+    # rcl cannot parse an empty override ("weights:="): the embedded weights are the node's default anyway
+    weights_param = ["-p", f"weights:={weights.weights}"] if weights.weights else []
+    params = ["-p", f"mode:={weights.mode}", *weights_param, "-p", "qos:=reliable",
               *(a for name, value in args.param for a in ("-p", f"{name}:={value}"))]
     remaps = [arg for role, topic in inputs.items() for arg in ("-r", f"{role}:={topic}")]
 
