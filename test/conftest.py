@@ -9,7 +9,9 @@ import subprocess
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+import threading
+import time
+from typing import Callable, Iterator, Optional, TypeVar
 
 import pytest
 
@@ -135,3 +137,19 @@ def embedded_student():
         return Matcher.from_pretrained()
     except MissingWeightsError as exc:
         pytest.skip(f"embedded student weights not trained yet: {exc}")
+
+
+T = TypeVar("T")
+
+
+def wait_on(cond: threading.Condition, predicate: Callable[[], Optional[T]], what: str, timeout: float) -> T:
+    """predicate() once it is neither None nor False, re-checked whenever `cond` is notified and every
+    0.1 s (graph changes arrive without a message); AssertionError naming `what` after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    with cond:
+        while (value := predicate()) is None or value is False:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+            cond.wait(min(remaining, 0.1))
+        return value

@@ -28,6 +28,7 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
+from conftest import wait_on
 from stfm_ros.bag_render import depth_image
 from stfm_ros.conversions import ns_to_stamp, pointcloud2_to_structured, stamp_to_ns
 from stfm_ros.messages import diagnostic_values
@@ -88,14 +89,7 @@ class FrontEndPeer:
 
     def wait(self, predicate: Callable[[], Optional[T]], what: str, timeout: float = TIMEOUT) -> T:
         """predicate() once it is neither None nor False (re-checked on every message and every 0.1 s)."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while (value := predicate()) is None or value is False:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-                self._cond.wait(min(remaining, 0.1))
-            return value
+        return wait_on(self._cond, predicate, what, timeout)
 
     def fresh_diagnostics(self) -> dict[str, str]:
         """A diagnostics message published after this call."""

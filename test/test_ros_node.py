@@ -25,6 +25,7 @@ from rclpy.qos import QoSProfile
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
+from conftest import wait_on
 from stfm_core.geometry import angle_between_deg, rotation_angle_deg, se3_inverse
 from stfm_ros.conversions import msg_to_pose, ns_to_stamp, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
 from stfm_ros.pipeline import UNKNOWN_SCALE_VARIANCE
@@ -85,16 +86,8 @@ class Peer:
                     self._cond.notify_all()
 
     def wait(self, predicate: Callable[[], Optional[T]], what: str, timeout: float = TIMEOUT) -> T:
-        """Block until predicate() gives neither None nor False, and return that (re-checked on every
-        message, and every 0.1 s for graph changes, which arrive without a message)."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while (value := predicate()) is None or value is False:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-                self._cond.wait(min(remaining, 0.1))
-            return value
+        """predicate() once it is neither None nor False (re-checked on every message and every 0.1 s)."""
+        return wait_on(self._cond, predicate, what, timeout)
 
     def count(self, kind: ProblemKind) -> int:
         return int(self.diagnostics[f"problem.{kind.value}"]) if self.diagnostics else 0
