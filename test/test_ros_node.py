@@ -10,7 +10,6 @@ import contextlib
 import os
 import sys
 import threading
-import time
 from typing import Any, Callable, Iterator, Optional, TypeVar
 
 import numpy as np
