@@ -1,13 +1,18 @@
 #!/usr/bin/env python3
 """Model speed, this implementation beside kornia's LoFTR with the same weights, in one run.
 
-Prints ms/pair (median of --repeats after a warm-up) for
-  * `full` (LoFTR size, 1-channel so kornia can run the same weights) at 640x480, ours vs kornia;
-  * `lite` student (3-channel) at 320x240, ours in fp32 and bf16, vs kornia built with the lite widths;
-and the targets: full <= 0.6x kornia, lite >= 10 pairs/s. Both networks get the same normalised
-tensors; the Matcher's numpy pre/post-processing is timed separately (`matcher.match`).
+Prints ms/pair (median of --repeats after a warm-up) and the match counts for
+  * `full` (LoFTR size, 1-channel so kornia runs the same seeded random weights) at 640x480 on a
+    photo-like pair and its homography, at the default threshold (random weights: next to no
+    matches, so no fine level) and at a threshold that keeps every mutual nearest pair (a match in
+    almost every cell: the fine level everywhere, the worst case for this implementation, which
+    computes the fine map only around the matches);
+  * `lite`: the embedded student at 320x240 on held-out synthetic pairs, ours in fp32 and bf16 vs
+    kornia built with the lite widths and the same trained weights, and the whole `Matcher.match`
+    call (numpy in, pixels out) in pairs/s.
+Targets (issue 2): full ours/kornia <= 0.6; lite Matcher.match >= 10 pairs/s at 320x240, fp32.
 
-    .venv/bin/python scripts/bench_model.py [--threads 2] [--repeats 7]
+    .venv/bin/python scripts/bench_model.py [--threads 2] [--repeats 5] [--skip-full]
 """
 
 from __future__ import annotations
@@ -17,22 +22,26 @@ import statistics
 import time
 import warnings
 
+import cv2
 import numpy as np
 import torch
 
 from stfm_core import Matcher
 from stfm_core.config import preset
+from stfm_core.preprocess import normalise_images
+
+EVERY_MUTUAL = 1e-6  # below any dual-softmax score of a mutual nearest pair
 
 
-def kornia_twin(matcher: Matcher):
-    """A kornia LoFTR with the widths of `matcher` and its weights."""
+def kornia_twin(matcher: Matcher, threshold: float):
+    """A kornia LoFTR with the widths of `matcher`, its weights and the given threshold."""
     from kornia.feature.loftr import LoFTR
     from kornia.feature.loftr.loftr import default_cfg
     c = matcher.config
     cfg = {**default_cfg, "resnetfpn": {"initial_dim": c.initial_dim, "block_dims": list(c.block_dims)},
            "coarse": {**default_cfg["coarse"], "d_model": c.d_coarse, "d_ffn": c.d_coarse, "nhead": c.coarse_nhead,
                       "layer_names": ["self", "cross"] * c.coarse_layers, "temp_bug_fix": c.temp_bug_fix},
-           "match_coarse": {**default_cfg["match_coarse"], "thr": c.match_threshold, "border_rm": c.border_rm},
+           "match_coarse": {**default_cfg["match_coarse"], "thr": threshold, "border_rm": c.border_rm},
            "fine": {**default_cfg["fine"], "d_model": c.d_fine, "d_ffn": c.d_fine, "nhead": c.fine_nhead,
                     "layer_names": ["self", "cross"] * c.fine_layers}}
     model = LoFTR(pretrained=None, config=cfg)
@@ -42,49 +51,106 @@ def kornia_twin(matcher: Matcher):
     return model.eval()
 
 
-def timed(fn, repeats: int) -> float:
-    fn()
+def timed(fn, repeats: int) -> tuple[float, object]:
+    """Median ms of `repeats` calls after one warm-up, and the last result."""
+    out = fn()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        fn()
+        out = fn()
         times.append(time.perf_counter() - t)
-    return 1000 * statistics.median(times)
+    return 1000 * statistics.median(times), out
+
+
+def photo_like_pair(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Multi-scale noise with discs and its view under a mild homography, uint8 RGB."""
+    rng = np.random.default_rng(0)
+    img = np.zeros((h, w, 3), np.float32)
+    for cells in (4, 12, 40, 120):
+        noise = rng.random((cells * h // w + 1, cells, 3)).astype(np.float32)
+        img += cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC) / 4
+    for _ in range(20):
+        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(5, 40)),
+                   rng.random(3).tolist(), -1)
+    img = np.clip(img * 255, 0, 255).astype(np.uint8)
+    H = np.array([[0.95, 0.05, 8.0], [-0.04, 0.97, 5.0], [1e-4, -5e-5, 1.0]])
+    return img, cv2.warpPerspective(img, H, (w, h), borderMode=cv2.BORDER_REFLECT)
+
+
+def network_inputs(matcher: Matcher, image0: np.ndarray, image1: np.ndarray):
+    c = matcher.config.in_channels
+    return tuple(normalise_images(torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255, c)
+                 for im in (image0, image1))
+
+
+def compare(matcher: Matcher, pairs, threshold: float, repeats: int) -> dict:
+    """ours fp32 / bf16 and kornia on the same network inputs: median ms over the pairs, mean matches."""
+    ref = kornia_twin(matcher, threshold)
+    rows = {"ours fp32": [], "ours bf16": [], "kornia": []}
+    counts = {k: [] for k in rows}
+    for image0, image1 in pairs:
+        x0, x1 = network_inputs(matcher, image0, image1)
+        ours = tuple(x.contiguous(memory_format=torch.channels_last) for x in (x0, x1))
+        with torch.inference_mode():
+            t, out = timed(lambda: matcher.model(*ours, match_threshold=threshold), repeats)
+            rows["ours fp32"].append(t)
+            counts["ours fp32"].append(out.b_ids.numel())
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                t, out = timed(lambda: matcher.model(*ours, match_threshold=threshold), repeats)
+            rows["ours bf16"].append(t)
+            counts["ours bf16"].append(out.b_ids.numel())
+            t, out = timed(lambda: ref({"image0": x0, "image1": x1}), repeats)
+            rows["kornia"].append(t)
+            counts["kornia"].append(len(out["keypoints0"]))
+    return {k: (statistics.median(v), statistics.mean(counts[k])) for k, v in rows.items()}
+
+
+def report(title: str, result: dict) -> float:
+    kornia = result["kornia"][0]
+    print(title)
+    for name, (ms, n) in result.items():
+        print(f"  {name:10s} {ms:8.1f} ms/pair  {ms / kornia:5.2f}x kornia  {n:7.0f} matches")
+    return result["ours fp32"][0] / kornia
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--pairs", type=int, default=4, help="held-out synthetic pairs for the lite student")
     ap.add_argument("--skip-full", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats}")
-    rows = []
-    cases = [("lite", 3, (240, 320))] + ([] if args.skip_full else [("full", 1, (480, 640))])
-    for name, channels, (h, w) in cases:
-        matcher = Matcher(preset(name), in_channels=channels, resize_long_side=None)
-        ref = kornia_twin(matcher)
-        x0 = torch.rand(1, channels, h, w)
-        x1 = torch.roll(x0, shifts=(3, 5), dims=(2, 3))
-        ours_in = (x0.contiguous(memory_format=torch.channels_last), x1.contiguous(memory_format=torch.channels_last))
-        with torch.inference_mode():
-            t_ours = timed(lambda: matcher.model(*ours_in), args.repeats)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                t_bf16 = timed(lambda: matcher.model(*ours_in), args.repeats)
-            t_kornia = timed(lambda: ref({"image0": x0, "image1": x1}), args.repeats)
-        img = (rng.random((h, w, 3)) * 255).astype(np.uint8)
-        t_api = timed(lambda: matcher.match(img, img), args.repeats)
-        rows.append((name, f"{w}x{h}", t_ours, t_bf16, t_kornia, t_api))
-    print(f"{'model':6s} {'size':8s} {'ours fp32':>10s} {'ours bf16':>10s} {'kornia':>10s} {'ratio':>6s} "
-          f"{'Matcher.match':>14s} {'pairs/s':>8s}")
-    for name, size, t_ours, t_bf16, t_kornia, t_api in rows:
-        print(f"{name:6s} {size:8s} {t_ours:8.1f}ms {t_bf16:8.1f}ms {t_kornia:8.1f}ms {t_ours / t_kornia:6.2f} "
-              f"{t_api:12.1f}ms {1000 / t_api:8.1f}")
-    print("targets: full ours/kornia <= 0.60; lite Matcher.match >= 10 pairs/s at 320x240 (fp32)")
+    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats} after a warm-up")
+
+    from stfm_core.data.synthetic import VALIDATION_SEEDS, SyntheticScenes
+    scenes = SyntheticScenes(size=(320, 240))
+    pairs = [(p.image0, p.image1) for p in map(scenes.render_pair, list(VALIDATION_SEEDS)[:args.pairs])]
+    student = Matcher.from_pretrained()
+    lite = compare(student, pairs, student.config.match_threshold, args.repeats)
+    report(f"lite student 320x240, {args.pairs} held-out synthetic pairs, threshold "
+           f"{student.config.match_threshold}", lite)
+    api = [timed(lambda: student.match(a, b), args.repeats)[0] for a, b in pairs]
+    api_ms = statistics.median(api)
+    print(f"  Matcher.match (numpy in, pixels out): {api_ms:.1f} ms = {1000 / api_ms:.1f} pairs/s (fp32)")
+    student.precision = "bf16"
+    api_bf16 = statistics.median([timed(lambda: student.match(a, b), args.repeats)[0] for a, b in pairs])
+    print(f"  Matcher.match, precision='bf16': {api_bf16:.1f} ms = {1000 / api_bf16:.1f} pairs/s")
+
+    ratios = {}
+    if not args.skip_full:
+        torch.manual_seed(0)
+        full = Matcher(preset("full"), in_channels=1, resize_long_side=None)
+        pair = [photo_like_pair(480, 640)]
+        for label, thr in (("default threshold", full.config.match_threshold),
+                           ("every mutual nearest pair", EVERY_MUTUAL)):
+            ratios[label] = report(f"full 640x480, seeded random weights, {label} ({thr:g})",
+                                   compare(full, pair, thr, args.repeats))
+    print("targets: lite Matcher.match >= 10 pairs/s fp32: "
+          f"{'met' if api_ms <= 100 else 'NOT met'} ({1000 / api_ms:.1f})")
+    for label, ratio in ratios.items():
+        print(f"         full ours/kornia <= 0.60 fp32, {label}: {'met' if ratio <= 0.6 else 'NOT met'} ({ratio:.2f})")
 
 
 if __name__ == "__main__":

@@ -112,7 +112,10 @@ def validate_match_settings(match_threshold: float, border_rm: int, window_size:
 
 FULL = ModelConfig()
 SLIM = ModelConfig(coarse_layers=2)
-LITE = ModelConfig(initial_dim=32, block_dims=(32, 64, 128), coarse_layers=2, coarse_nhead=8,
+# Widths chosen by timing (scripts/bench_model.py): 32/64/128 ran at 6.6 pairs/s in fp32; 24/32/96 leaves
+# margin over 10. The embedded teacher keeps 32/64/128 (its checkpoint carries its own config):
+# distillation only needs its coarse scores and fine expectations, which do not depend on widths.
+LITE = ModelConfig(initial_dim=24, block_dims=(24, 32, 96), coarse_layers=2, coarse_nhead=8,
                    fine_layers=1, fine_nhead=4, resize_long_side=320)
 
 PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE}

@@ -104,11 +104,11 @@ def spawn(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., Pr
 
 @pytest.fixture(scope="session")
 def rendered_pair():
-    """A held-out synthetic RGB-D pair (320x240) with known pose: 11.5 deg of rotation, 0.2 m
-    sideways. Validation seeds are never used for training."""
+    """The first held-out synthetic RGB-D pair (320x240), known pose: 29.8 deg of rotation, 0.22 m of
+    baseline. Validation seeds are never used for training."""
     from stfm_core.data.synthetic import VALIDATION_SEEDS, SyntheticScenes
 
-    return SyntheticScenes(size=(320, 240)).render_pair(VALIDATION_SEEDS[2])
+    return SyntheticScenes(size=(320, 240)).render_pair(VALIDATION_SEEDS[0])
 
 
 @dataclass(frozen=True)
@@ -121,10 +121,11 @@ class PoseBounds:
 
 @pytest.fixture(scope="session")
 def stated_pose_error() -> PoseBounds:
-    # rendered_pair rotates 11.5 deg, so the identity would be 11.5 deg off. The embedded lite student
-    # (450 CPU training steps, see stfm_core/weights/MODEL_CARD.md) measures 6.3 deg / 15.3 deg on it;
-    # the bounds leave margin for thread-count and BLAS differences, and still fail random matches.
-    return PoseBounds(rotation_deg=8.0, translation_direction_deg=25.0)
+    # rendered_pair rotates 29.8 deg, so the identity would be 29.8 deg off. The embedded lite student
+    # (24/32/96, 3000 CPU training steps, see stfm_core/weights/MODEL_CARD.md) measures 1.9 deg / 11.2 deg
+    # on it through the pipeline; the bounds leave margin for thread-count and BLAS differences, and still
+    # fail random matches. (Across the first six held-out pairs its rotation error is 0.3-8.8 deg.)
+    return PoseBounds(rotation_deg=5.0, translation_direction_deg=20.0)
 
 
 @pytest.fixture(scope="session")

@@ -25,10 +25,10 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Optional[Tensor] =
         k = k * kv_mask[:, :, None, None]
         v = v * kv_mask[:, :, None, None]
     length = v.shape[1]
-    v = v / length
-    kv = torch.einsum("bshd,bshv->bhdv", k, v)
-    z = 1.0 / (torch.einsum("blhd,bhd->blh", q, k.sum(dim=1)) + eps)
-    return torch.einsum("blhd,bhdv,blh->blhv", q, kv, z) * length
+    q, k, v = q.transpose(1, 2), k.transpose(1, 2), (v / length).transpose(1, 2)  # (B, H, L|S, D) views
+    kv = k.transpose(2, 3) @ v  # (B, H, D, D)
+    z = 1.0 / ((q * k.sum(dim=2, keepdim=True)).sum(dim=3, keepdim=True) + eps)  # (B, H, L, 1)
+    return ((q @ kv) * (z * length)).transpose(1, 2)
 
 
 class EncoderLayer(nn.Module):
@@ -54,9 +54,13 @@ class EncoderLayer(nn.Module):
                 source_mask: Optional[Tensor] = None) -> Tensor:
         """x (B, L, C), source (B, S, C), masks (B, L) / (B, S) bool -> (B, L, C)."""
         b = x.shape[0]
-        q = self.q_proj(x).view(b, -1, self.nhead, self.dim)
-        k = self.k_proj(source).view(b, -1, self.nhead, self.dim)
-        v = self.v_proj(source).view(b, -1, self.nhead, self.dim)
+        if source is x:  # self-attention: one product for q, k and v
+            weight = torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight])
+            q, k, v = F.linear(x, weight).view(b, -1, 3, self.nhead, self.dim).unbind(2)
+        else:
+            q = self.q_proj(x).view(b, -1, self.nhead, self.dim)
+            k = self.k_proj(source).view(b, -1, self.nhead, self.dim)
+            v = self.v_proj(source).view(b, -1, self.nhead, self.dim)
         message = linear_attention(q, k, v, x_mask, source_mask)
         message = self.norm1(self.merge(message.reshape(b, -1, self.nhead * self.dim)))
         message = self.norm2(self.mlp(torch.cat([x, message], dim=2)))

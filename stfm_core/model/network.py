@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from ..config import ModelConfig
 from .attention import FeatureTransformer
-from .backbone import ResNetFPN
+from .backbone import Pyramid, ResNetFPN, windows_to_blocks
 from .coarse import CoarseMatches, CoarseScores, cell_keypoints, dual_softmax, select_matches
 from .fine import FineWindows, expectation
 from .position import SinePositionEncoding
@@ -26,16 +26,17 @@ FINE_SCALE = 2  # fine map = 1/2 of the input
 
 @dataclass
 class CoarseFeatures:
-    """Transformed coarse features and raw fine maps of one batch of pairs.
+    """Transformed coarse features of one batch of pairs, and what their fine maps are made from.
 
-    feat_c0 (B, L, Cc), feat_c1 (B, S, Cc); feat_f0 (B, Cf, H0/2, W0/2), feat_f1 (B, Cf, H1/2, W1/2);
+    feat_c0 (B, L, Cc), feat_c1 (B, S, Cc); pyramids: the backbone's Pyramid of each image, or a single
+    one of 2B images (image 0 batch, then image 1 batch) when both have one size, so that the fine maps
+    are computed in one call, where they are needed (`STFMNet.fine_maps`);
     shape0_c = (H0/8, W0/8), shape1_c; mask0_c (B, L) / mask1_c (B, S) bool or None (True = valid cell).
     """
 
     feat_c0: Tensor
     feat_c1: Tensor
-    feat_f0: Tensor
-    feat_f1: Tensor
+    pyramids: tuple[Pyramid, ...]
     shape0_c: tuple[int, int]
     shape1_c: tuple[int, int]
     mask0_c: Optional[Tensor]
@@ -86,33 +87,54 @@ class STFMNet(nn.Module):
             if image.shape[2] % COARSE_SCALE or image.shape[3] % COARSE_SCALE:
                 raise ValueError(f"{name} is {tuple(image.shape[2:])}: height and width must be multiples of 8")
         if image0.shape == image1.shape:  # one backbone call for both: half the launches
-            coarse, fine = self.backbone(torch.cat([image0, image1], dim=0))
-            (c0, c1), (f0, f1) = coarse.chunk(2), fine.chunk(2)
+            pyramids: tuple[Pyramid, ...] = (self.backbone.bottom_up(torch.cat([image0, image1], dim=0)),)
+            c0, c1 = pyramids[0].coarse.chunk(2)
         else:
-            c0, f0 = self.backbone(image0)
-            c1, f1 = self.backbone(image1)
+            pyramids = (self.backbone.bottom_up(image0), self.backbone.bottom_up(image1))
+            c0, c1 = pyramids[0].coarse, pyramids[1].coarse
         shape0_c, shape1_c = (c0.shape[2], c0.shape[3]), (c1.shape[2], c1.shape[3])
         feat_c0 = self.pos_encoding(c0).flatten(2).transpose(1, 2)
         feat_c1 = self.pos_encoding(c1).flatten(2).transpose(1, 2)
         mask0_c = _coarse_mask(mask0, shape0_c)
         mask1_c = _coarse_mask(mask1, shape1_c)
         feat_c0, feat_c1 = self.loftr_coarse(feat_c0, feat_c1, mask0_c, mask1_c)
-        return CoarseFeatures(feat_c0, feat_c1, f0, f1, shape0_c, shape1_c, mask0_c, mask1_c)
+        return CoarseFeatures(feat_c0, feat_c1, pyramids, shape0_c, shape1_c, mask0_c, mask1_c)
 
     def score(self, feats: CoarseFeatures) -> CoarseScores:
         return dual_softmax(feats.feat_c0, feats.feat_c1, self.config.dsmax_temperature, feats.mask0_c,
                             feats.mask1_c)
 
+    def fine_maps(self, feats: CoarseFeatures, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor,
+                  window_size: int) -> tuple[Tensor, Tensor]:
+        """Fine maps feat_f0 (B, Cf, H0/2, W0/2), feat_f1 (B, Cf, H1/2, W1/2) for windows at the matches (M,).
+
+        In eval mode only the blocks the windows touch are computed (the rest is zero); in training the
+        whole maps, since BatchNorm then takes its statistics over them.
+        """
+        b = feats.feat_c0.shape[0]
+        stride = COARSE_SCALE // FINE_SCALE
+        if self.training:
+            blocks0 = blocks1 = None
+        else:
+            blocks0 = windows_to_blocks(b_ids, i_ids, feats.shape0_c, b, stride, window_size)
+            blocks1 = windows_to_blocks(b_ids, j_ids, feats.shape1_c, b, stride, window_size)
+        if len(feats.pyramids) == 1:
+            blocks = None if blocks0 is None else torch.cat([blocks0, blocks1])
+            return self.backbone.top_down(feats.pyramids[0], blocks).chunk(2)
+        return (self.backbone.top_down(feats.pyramids[0], blocks0),
+                self.backbone.top_down(feats.pyramids[1], blocks1))
+
     def refine(self, feats: CoarseFeatures, b_ids: Tensor, i_ids: Tensor, j_ids: Tensor,
                window_size: int) -> Tensor:
         """Fine expectation at the given coarse matches (M,) -> expec_f (M, 3)."""
         if b_ids.numel() == 0:
-            return feats.feat_f0.new_zeros((0, 3), dtype=torch.float32)
-        stride = feats.feat_f0.shape[2] // feats.shape0_c[0]
+            return feats.feat_c0.new_zeros((0, 3), dtype=torch.float32)
+        feat_f0, feat_f1 = self.fine_maps(feats, b_ids, i_ids, j_ids, window_size)
+        stride = COARSE_SCALE // FINE_SCALE
         # Always fp32: in bf16 the backward of the 25-way heatmap expectation was off by 1e4 (gradient norm
         # 469 vs 0.01 in fp32 for the same batch), which drowned the coarse losses; the fine level is cheap.
-        with torch.autocast(feats.feat_f0.device.type, enabled=False):
-            win0, win1 = self.fine_preprocess(feats.feat_f0.float(), feats.feat_f1.float(), feats.feat_c0.float(),
+        with torch.autocast(feat_f0.device.type, enabled=False):
+            win0, win1 = self.fine_preprocess(feat_f0.float(), feat_f1.float(), feats.feat_c0.float(),
                                               feats.feat_c1.float(), b_ids, i_ids, j_ids, feats.shape0_c[1],
                                               feats.shape1_c[1], stride, window_size)
             win0, win1 = self.loftr_fine(win0, win1)
