@@ -69,7 +69,7 @@ from stfm_core.geometry import (make_se3, pose_auc, quaternion_to_rotation, rela
                                 se3_inverse)
 
 from .conversions import stamp_to_ns
-from .frontend_pipeline import FrameAssembler, FrameRecord, FrontEndPipeline, TrackingState
+from .frontend_pipeline import FrameAssembler, FrameMessages, FrameRecord, FrontEndPipeline, TrackingState
 from .matcher_node import STUDENT_STREAMS, TEACHER_STREAMS
 from .matchers import load_matcher as load_configured_matcher
 from .matchers import matcher_source
@@ -585,31 +585,21 @@ class StereoPairing:
         return dict(zip(self.streams, self.sync.stats.unmatched))
 
 
-@dataclass(frozen=True)
-class _Frame:
-    image: Any
-    depth: Optional[Any]
-    camera_info: Optional[Any]
-
-
 class SequencePairing:
     """Consecutive frames of camera 0: a frame is image0 (+ depth0 synchronised with it for the
-    teacher) with the latest camera_info0; each frame makes a pair with the one before it."""
+    teacher) with the latest camera_info0, formed as the node's front end forms frames
+    (FrameAssembler); each frame makes a pair with the one before it."""
+
+    ROLES = {"image0": "image", "depth0": "depth", "camera_info0": "camera_info"}  # bag role -> frame role
 
     def __init__(self, teacher: bool, slop_s: float, queue_size: int) -> None:
-        self.streams = ("image0", "depth0") if teacher else ("image0",)
-        self.sync = ApproximateTimeSync(len(self.streams), slop_s, queue_size)
-        self._camera_info: Optional[Any] = None
-        self._previous: Optional[_Frame] = None
+        self.frames = FrameAssembler(teacher, slop_s, queue_size)
+        self._previous: Optional[FrameMessages] = None
 
     def add(self, role: str, msg: Any) -> Optional[Pair]:
-        if role == "camera_info0":
-            self._camera_info = msg
+        frame = self.frames.add(self.ROLES[role], msg)
+        if frame is None:
             return None
-        synced = self.sync.add(self.streams.index(role), stamp_to_ns(msg.header.stamp), msg)
-        if synced is None:
-            return None
-        frame = _Frame(image=synced[0], depth=synced[1] if len(synced) > 1 else None, camera_info=self._camera_info)
         previous, self._previous = self._previous, frame
         if previous is None:
             return None
@@ -618,7 +608,7 @@ class SequencePairing:
                     cameras=(0, 0))
 
     def unmatched(self) -> dict[str, int]:
-        return dict(zip(self.streams, self.sync.stats.unmatched))
+        return {f"{stream}0": count for stream, count in self.frames.unmatched().items()}
 
 
 # ------------------------------------------------------------------------------------------ output
