@@ -3,15 +3,17 @@ rendered pair with known pose."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import sys
 import subprocess
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 import threading
 import time
-from typing import Callable, Iterator, Optional, TypeVar
+from typing import Any, Callable, Iterator, Optional, Sequence, TypeVar
 
 import pytest
 
@@ -154,3 +156,22 @@ def wait_on(cond: threading.Condition, predicate: Callable[[], Optional[T]], wha
                 raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
             cond.wait(min(remaining, 0.1))
         return value
+
+
+@contextlib.contextmanager
+def matcher_node_process(spawn: Callable[..., "Process"], namespace: str, params: Sequence[str],
+                         peer: Any, ready: Callable[[], Any]) -> Iterator["Process"]:
+    """matcher_node in its own process under `namespace`, with `peer` (a DDS peer with close()) talking to
+    it: waits for `ready()` (raises AssertionError on timeout, which then carries the node's log), and
+    on leaving closes the peer and checks that the node stopped cleanly on SIGINT."""
+    argv = [sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-r", f"__ns:={namespace}", *params]
+    process = spawn(argv, env={**os.environ, "OMP_NUM_THREADS": "1"})  # nodes and tests share 2 cores
+    try:
+        try:
+            ready()
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; the node's log:\n{process.log()}") from None
+        yield process
+    finally:
+        peer.close()
+    assert process.stop() == 0, process.log()

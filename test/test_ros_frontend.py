@@ -28,7 +28,7 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from conftest import wait_on
+from conftest import matcher_node_process, wait_on
 from stfm_ros.bag_render import depth_image
 from stfm_ros.conversions import ns_to_stamp, pointcloud2_to_structured, stamp_to_ns
 from stfm_ros.messages import diagnostic_values
@@ -140,20 +140,12 @@ def inputs() -> list[FrameInput]:
 @pytest.fixture(scope="module")
 def frontend_node(spawn, rclpy_context) -> Iterator[tuple[FrontEndPeer, Any]]:
     namespace = f"/stfm_frontend_test_{os.getpid()}"
-    process = spawn([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-r", f"__ns:={namespace}",
-                     *NODE_ARGS], env={**os.environ, "OMP_NUM_THREADS": "1"})
     peer = FrontEndPeer(rclpy_context, namespace)
-    try:
-        try:
-            peer.wait(lambda: all(p.get_subscription_count() for p in peer.pubs.values())
-                      and peer.diagnostics is not None and peer.params.wait_for_services(timeout_sec=0.0),
-                      "the node's subscriptions, /diagnostics and parameter services")
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; the node's log:\n{process.log()}") from None
+    with matcher_node_process(spawn, namespace, NODE_ARGS, peer, lambda: peer.wait(
+            lambda: all(p.get_subscription_count() for p in peer.pubs.values())
+            and peer.diagnostics is not None and peer.params.wait_for_services(timeout_sec=0.0),
+            "the node's subscriptions, /diagnostics and parameter services")) as process:
         yield peer, process
-    finally:
-        peer.close()
-    assert process.stop() == 0, process.log()
 
 
 class Stamps:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 import threading
 from typing import Any, Callable, Iterator, Optional, TypeVar
 
@@ -24,7 +23,7 @@ from rclpy.qos import QoSProfile
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from conftest import wait_on
+from conftest import matcher_node_process, wait_on
 from stfm_core.geometry import angle_between_deg, rotation_angle_deg, se3_inverse
 from stfm_ros.conversions import msg_to_pose, ns_to_stamp, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
 from stfm_ros.pipeline import UNKNOWN_SCALE_VARIANCE
@@ -168,19 +167,10 @@ def running_node(spawn: Callable[..., Any], context: Any, name: str, streams: tu
     """matcher_node in its own process (namespace unique to this run) and a Peer connected to it;
     on leaving, the node must stop cleanly on SIGINT."""
     namespace = f"/stfm_test_{os.getpid()}_{name}"
-    argv = [sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-r", f"__ns:={namespace}",
-            "-p", "diagnostics_period:=0.2", *params]
-    process = spawn(argv, env={**os.environ, "OMP_NUM_THREADS": "1"})  # nodes and tests share 2 cores
     peer = Peer(context, namespace)
-    try:
-        try:
-            peer.wait_connected(streams)
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; the node's log:\n{process.log()}") from None
+    with matcher_node_process(spawn, namespace, ("-p", "diagnostics_period:=0.2", *params), peer,
+                              lambda: peer.wait_connected(streams)) as process:
         yield peer, process
-    finally:
-        peer.close()
-    assert process.stop() == 0, process.log()
 
 
 @pytest.fixture(scope="module")
