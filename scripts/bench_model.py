@@ -3,7 +3,7 @@
 
 Prints ms/pair (median of --repeats after a warm-up) and the match counts for
   * `full` (LoFTR size, 1-channel so kornia runs the same seeded random weights) at 640x480 on a
-    photo-like pair and its homography, at the default threshold (random weights: next to no
+    held-out synthetic pair, at the default threshold (random weights: next to no
     matches, so no fine level) and at a threshold that keeps every mutual nearest pair (a match in
     almost every cell: the fine level everywhere, the worst case for this implementation, which
     computes the fine map only around the matches);
@@ -22,7 +22,6 @@ import statistics
 import time
 import warnings
 
-import cv2
 import numpy as np
 import torch
 
@@ -51,30 +50,22 @@ def kornia_twin(matcher: Matcher, threshold: float):
     return model.eval()
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    """Median ms of `repeats` calls after one warm-up, and the last result."""
-    out = fn()
-    times = []
+def timed(fn, repeats: int) -> float:
+    """Median ms of `repeats` calls after one warm-up."""
+    return interleaved({"fn": fn}, repeats)[0]["fn"]
+
+
+def interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Each function once as a warm-up, then `repeats` rounds calling each in turn, so that the machine's
+    drift hits all of them alike. -> (median ms per name, last result per name)."""
+    out = {name: fn() for name, fn in fns.items()}
+    times: dict = {name: [] for name in fns}
     for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return 1000 * statistics.median(times), out
-
-
-def photo_like_pair(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Multi-scale noise with discs and its view under a mild homography, uint8 RGB."""
-    rng = np.random.default_rng(0)
-    img = np.zeros((h, w, 3), np.float32)
-    for cells in (4, 12, 40, 120):
-        noise = rng.random((cells * h // w + 1, cells, 3)).astype(np.float32)
-        img += cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC) / 4
-    for _ in range(20):
-        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(5, 40)),
-                   rng.random(3).tolist(), -1)
-    img = np.clip(img * 255, 0, 255).astype(np.uint8)
-    H = np.array([[0.95, 0.05, 8.0], [-0.04, 0.97, 5.0], [1e-4, -5e-5, 1.0]])
-    return img, cv2.warpPerspective(img, H, (w, h), borderMode=cv2.BORDER_REFLECT)
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            out[name] = fn()
+            times[name].append(1000 * (time.perf_counter() - t))
+    return {name: statistics.median(v) for name, v in times.items()}, out
 
 
 def network_inputs(matcher: Matcher, image0: np.ndarray, image1: np.ndarray):
@@ -84,24 +75,26 @@ def network_inputs(matcher: Matcher, image0: np.ndarray, image1: np.ndarray):
 
 
 def compare(matcher: Matcher, pairs, threshold: float, repeats: int) -> dict:
-    """ours fp32 / bf16 and kornia on the same network inputs: median ms over the pairs, mean matches."""
+    """ours fp32 / bf16 and kornia on the same network inputs, interleaved: median ms over the pairs,
+    mean matches."""
     ref = kornia_twin(matcher, threshold)
-    rows = {"ours fp32": [], "ours bf16": [], "kornia": []}
-    counts = {k: [] for k in rows}
+
+    def bf16(*x):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return matcher.model(*x, match_threshold=threshold)
+
+    rows: dict = {"ours fp32": [], "ours bf16": [], "kornia": []}
+    counts: dict = {k: [] for k in rows}
     for image0, image1 in pairs:
         x0, x1 = network_inputs(matcher, image0, image1)
         ours = tuple(x.contiguous(memory_format=torch.channels_last) for x in (x0, x1))
         with torch.inference_mode():
-            t, out = timed(lambda: matcher.model(*ours, match_threshold=threshold), repeats)
-            rows["ours fp32"].append(t)
-            counts["ours fp32"].append(out.b_ids.numel())
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                t, out = timed(lambda: matcher.model(*ours, match_threshold=threshold), repeats)
-            rows["ours bf16"].append(t)
-            counts["ours bf16"].append(out.b_ids.numel())
-            t, out = timed(lambda: ref({"image0": x0, "image1": x1}), repeats)
-            rows["kornia"].append(t)
-            counts["kornia"].append(len(out["keypoints0"]))
+            ms, out = interleaved({"ours fp32": lambda: matcher.model(*ours, match_threshold=threshold),
+                                   "ours bf16": lambda: bf16(*ours),
+                                   "kornia": lambda: ref({"image0": x0, "image1": x1})}, repeats)
+        for name in rows:
+            rows[name].append(ms[name])
+            counts[name].append(len(out[name]["keypoints0"]) if name == "kornia" else out[name].b_ids.numel())
     return {k: (statistics.median(v), statistics.mean(counts[k])) for k, v in rows.items()}
 
 
@@ -122,7 +115,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     warnings.simplefilter("ignore")
-    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats} after a warm-up")
+    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats} after a warm-up, "
+          "ours and kornia interleaved")
 
     from stfm_core.data.synthetic import VALIDATION_SEEDS, SyntheticScenes
     scenes = SyntheticScenes(size=(320, 240))
@@ -131,18 +125,19 @@ def main() -> None:
     lite = compare(student, pairs, student.config.match_threshold, args.repeats)
     report(f"lite student 320x240, {args.pairs} held-out synthetic pairs, threshold "
            f"{student.config.match_threshold}", lite)
-    api = [timed(lambda: student.match(a, b), args.repeats)[0] for a, b in pairs]
+    api = [timed(lambda: student.match(a, b), args.repeats) for a, b in pairs]
     api_ms = statistics.median(api)
     print(f"  Matcher.match (numpy in, pixels out): {api_ms:.1f} ms = {1000 / api_ms:.1f} pairs/s (fp32)")
     student.precision = "bf16"
-    api_bf16 = statistics.median([timed(lambda: student.match(a, b), args.repeats)[0] for a, b in pairs])
+    api_bf16 = statistics.median([timed(lambda: student.match(a, b), args.repeats) for a, b in pairs])
     print(f"  Matcher.match, precision='bf16': {api_bf16:.1f} ms = {1000 / api_bf16:.1f} pairs/s")
 
     ratios = {}
     if not args.skip_full:
         torch.manual_seed(0)
         full = Matcher(preset("full"), in_channels=1, resize_long_side=None)
-        pair = [photo_like_pair(480, 640)]
+        big = SyntheticScenes(size=(640, 480)).render_pair(VALIDATION_SEEDS[0])
+        pair = [(big.image0, big.image1)]
         for label, thr in (("default threshold", full.config.match_threshold),
                            ("every mutual nearest pair", EVERY_MUTUAL)):
             ratios[label] = report(f"full 640x480, seeded random weights, {label} ({thr:g})",
