@@ -1,37 +1,44 @@
-# Defaults of stfm_ros matcher_node (the same values as stfm_ros/parameters.py, checked by a test).
+# Defaults of stfm_ros matcher_node, written from the table in stfm_ros/parameters.py by
+#   python -m stfm_ros.parameters > config/matcher.yaml
+# (a test checks that this file is what that prints; what each one does: matcher_node --help).
 # ros2 run stfm_ros matcher_node --ros-args --params-file config/matcher.yaml
 /**:
   ros__parameters:
-    mode: student              # student (RGB) | teacher (RGB-D, subscribes depth0/depth1) | frontend; read-only
-    weights: ""                # checkpoint path; "" = the embedded weights for `mode`; sift = OpenCV SIFT
-    match_threshold: 0.2       # theta_c in [0, 1]
-    window_size: 5             # odd, 3..9
-    border_rm: 2
-    max_matches: 0             # 0 = all
-    resize_long_side: 320      # 0 = input size (a multiple of 8)
-    ransac_threshold_px: 1.0   # student/teacher pose
-    ransac_confidence: 0.99999 # student/teacher pose
-    min_inliers: 15            # student/teacher pose
-    sync_slop: 0.02            # seconds
-    sync_queue_size: 10
-    qos: sensor_data           # sensor_data | reliable; read-only
-    device: cpu                # cpu | cuda
-    threads: 0                 # CPU threads of torch and OpenCV, 0 = their defaults; read-only
+    mode: student  # [student|teacher|frontend], read-only
+    weights: ''
+    match_threshold: 0.2  # [0..1]
+    window_size: 5  # [3..9, step 2]
+    border_rm: 2  # [0..16]
+    max_matches: 0  # [0..1000000], 0 = all
+    resize_long_side: 640  # [0..2048], 0 = always the image's own size
+    precision: fp32  # [fp32|bf16]
+    threads: 0  # [0..256], read-only
+    ransac_threshold_px: 1.0  # [0.05..50]
+    ransac_confidence: 0.99999  # [0.5..1]
+    min_inliers: 15  # [5..100000]
+    sync_slop: 0.02  # [0..1]
+    sync_queue_size: 30  # [1..1000]
+    camera_info_wait: 0.5  # [0..10]
+    qos: reliable  # [reliable|sensor_data], read-only
+    device: cpu  # [cpu|cuda]
     publish_debug_image: true
-    diagnostics_period: 1.0    # seconds; read-only
-    # mode frontend (stfm_core.frontend.FrontEndConfig; applied from the next frame when changed)
-    frontend_depth: false      # also subscribe depth (metric poses); read-only
-    odom_frame: odom           # frame_id of odometry: the first frame's camera
-    frontend_min_matches: 15
-    frontend_min_inliers: 40
-    frontend_min_parallax_px: 8.0
-    frontend_ransac_px: 1.0
-    frontend_pnp_ransac_px: 2.0
-    frontend_ransac_confidence: 0.999
-    frontend_min_pnp_points: 12
-    frontend_keyframe_min_overlap: 0.6
-    frontend_keyframe_min_inliers: 80
-    frontend_keyframe_max_parallax_px: 40.0
-    frontend_same_point_px: 0.5
-    frontend_carry_radius_px: 4.0
-    frontend_min_triangulation_deg: 1.0
+    diagnostics_period: 1.0  # [0.05..60], read-only
+    frontend_depth: false  # read-only
+    odom_frame: stfm_odom
+    base_frame: ''
+    camera_extrinsic: 0 0 0 -0.5 0.5 -0.5 0.5
+    keyframe_frame: stfm_keyframe
+    publish_tf: true
+    frontend_min_matches: 15  # [5..100000]
+    frontend_min_inliers: 40  # [0..100000]
+    frontend_min_parallax_px: 8.0  # [0..1000]
+    frontend_ransac_px: 1.0  # [0.05..50]
+    frontend_pnp_ransac_px: 2.0  # [0.05..50]
+    frontend_ransac_confidence: 0.999  # [0.5..1]
+    frontend_min_pnp_points: 12  # [6..100000]
+    frontend_keyframe_min_overlap: 0.6  # [0..1]
+    frontend_keyframe_min_inliers: 80  # [0..100000]
+    frontend_keyframe_max_parallax_px: 40.0  # [0..5000]
+    frontend_same_point_px: 0.5  # [0..64]
+    frontend_carry_radius_px: 4.0  # [0..64]
+    frontend_min_triangulation_deg: 1.0  # [0..90]

@@ -5,6 +5,8 @@
     python scripts/bench_data.py --texture-dir /work/shared/data/train-photos
     python scripts/bench_data.py --plot pairs.png        # also draw a few pairs (RGB + depth)
     python scripts/bench_data.py --passes 3              # on a busy machine: best of 3 per seed
+    python scripts/bench_data.py --mix v2 --size 640 480 --texture-dir ../shared/data/train-photos
+                                                         # the training mix v2, per family
 
 Prints pairs/s beside the target (30 pairs/s at 320x240 on one core), and statistics of the pairs
 (overlap, baseline, rotation, invalid depth) so their distribution can be checked as well.
@@ -67,6 +69,34 @@ def plot_pairs(pairs: list[RGBDPair], path: Path) -> None:
     plt.close(fig)
 
 
+def bench_mix(args: argparse.Namespace) -> int:
+    """Pairs/s (CPU time, one thread) of each family of the training mix v2 and of the mix as a whole."""
+    from stfm_core.data.mixture import TrainingMixture
+    from stfm_core.training.trainer import sample_seed
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    mixture = TrainingMixture(tuple(args.size), str(args.texture_dir) if args.texture_dir else None, "v2")
+    per_family: dict[str, list[float]] = {}
+    pairs = []
+    for index in tqdm(range(args.pairs), desc="rendering mix v2", unit="pair"):
+        seed = sample_seed(index)
+        family = mixture.family(seed)
+        start = time.process_time()
+        pairs.append(mixture.render_pair(seed))
+        per_family.setdefault(family, []).append(time.process_time() - start)
+    total = sum(sum(v) for v in per_family.values())
+    print(f"mix v2 at {args.size[0]}x{args.size[1]}, 1 thread, CPU time (first pair of a family includes its "
+          f"set-up): {len(pairs) / total:.1f} pairs/s, {1e3 * total / len(pairs):.0f} ms/pair")
+    for family, times in sorted(per_family.items()):
+        print(f"{family:>18}: {len(times):3d} pairs, median {1e3 * np.median(times):.0f} ms/pair")
+    print(f"load average during the run: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    if args.plot is not None:
+        plot_pairs(pairs[: args.plot_pairs], args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pairs", type=int, default=100, help="pairs to time")
@@ -76,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=TRAIN_SEEDS[0])
     parser.add_argument("--plot", type=Path, default=None, help="write a picture of a few pairs here")
     parser.add_argument("--plot-pairs", type=int, default=6)
+    parser.add_argument("--mix", choices=["rooms", "v2"], default="rooms",
+                        help="rooms: the room generator alone (statistics below); v2: the training mix, per family")
     args = parser.parse_args(argv)
+    if args.mix == "v2":
+        return bench_mix(args)
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)

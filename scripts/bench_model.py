@@ -1,35 +1,124 @@
 #!/usr/bin/env python3
-"""Model speed, this implementation beside kornia's LoFTR with the same weights, in one run.
+"""Model speed and memory on a real pair, each figure beside its baseline from the same run (issue 11).
 
-Prints ms/pair (median of --repeats after a warm-up) and the match counts for
-  * `full` (LoFTR size, 1-channel so kornia runs the same seeded random weights) at 640x480 on a
-    held-out synthetic pair, at the default threshold (random weights: next to no
-    matches, so no fine level) and at a threshold that keeps every mutual nearest pair (a match in
-    almost every cell: the fine level everywhere, the worst case for this implementation, which
-    computes the fine map only around the matches);
-  * `lite`: the embedded student at 320x240 on held-out synthetic pairs, ours in fp32 and bf16 vs
-    kornia built with the lite widths and the same trained weights, and the whole `Matcher.match`
-    call (numpy in, pixels out) in pairs/s.
-Targets (issue 2): full ours/kornia <= 0.6; lite Matcher.match >= 10 pairs/s at 320x240, fp32.
+Input: the Middlebury templeRing pair (views 13 and 14, read with cv2, scaled to 640x480).
+Rows:
+  * lite (the embedded student), `Matcher.match` (numpy in, pixels out) at 640x480, default threshold:
+    pairs/s in fp32 and bf16 with the streamed coarse matching, and the dense coarse matching (the N x N
+    dual-softmax matrix, the pre-issue-11 path) as the baseline; fp32 with the other thread count
+    (2 when auto gives 1);
+  * full (LoFTR size, grey, seeded random weights) vs kornia's LoFTR with the same weights at 640x480 and
+    threshold 0 (every mutual nearest pair goes through the fine stage), interleaved against drift;
+  * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
+    subprocess: peak RSS (resource.getrusage ru_maxrss) and ms per megapixel;
+  * with --profile: the top operators of one lite fp32 `Matcher.match` (torch.profiler).
+Targets: lite >= 3 pairs/s fp32 and >= 5 bf16; full ours <= 0.5x kornia; 1600x1200 peak RSS < 4 GB and
+ms/MP not above the dense path's at 1280x960. Timings are medians after a warm-up; on a shared machine
+they are pessimistic.
 
-    .venv/bin/python scripts/bench_model.py [--threads 2] [--repeats 5] [--skip-full]
+    .venv/bin/python scripts/bench_model.py [--threads 0] [--repeats 5] [--profile] [--skip-full] [--skip-memory]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
+import json
+import resource
 import statistics
+import subprocess
+import sys
 import time
 import warnings
+from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from stfm_core import Matcher
 from stfm_core.config import preset
-from stfm_core.preprocess import normalise_images
+from stfm_core.settings import resolve_threads
 
-EVERY_MUTUAL = 1e-6  # below any dual-softmax score of a mutual nearest pair
+ROOT = Path(__file__).resolve().parents[1]
+PAIR = [ROOT.parent / "shared" / "data" / "middlebury-templering" / f"templeR{n:04d}.png" for n in (13, 14)]
+GiB = 1024**3
+
+
+def load_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Middlebury pair as uint8 RGB at width x height."""
+    images = []
+    for path in PAIR:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            sys.exit(f"cannot read {path}: this benchmark needs ../shared/data/middlebury-templering")
+        images.append(cv2.cvtColor(cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA
+                                               if width <= bgr.shape[1] else cv2.INTER_LINEAR), cv2.COLOR_BGR2RGB))
+    return images[0], images[1]
+
+
+@contextlib.contextmanager
+def dense_coarse(matcher: Matcher):
+    """Benchmark-only: `Matcher.match` with the dense N x N coarse matching (the baseline)."""
+    net = matcher.model
+    net.forward = functools.partial(type(net).forward, net, dense_coarse=True)
+    try:
+        yield
+    finally:
+        del net.forward
+
+
+def interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Each function once as a warm-up, then `repeats` rounds calling each in turn, so that the machine's
+    drift hits all alike. -> (median ms per name, last result per name)."""
+    out = {name: fn() for name, fn in fns.items()}
+    times: dict = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            out[name] = fn()
+            times[name].append(1000 * (time.perf_counter() - t))
+    return {name: statistics.median(v) for name, v in times.items()}, out
+
+
+def verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def bench_lite(repeats: int, threads: int) -> tuple[dict, Matcher, tuple[np.ndarray, np.ndarray]]:
+    student = Matcher.from_pretrained()
+    student.resize_long_side = 640
+    a, b = load_pair(640, 480)
+
+    def run(precision: str, dense: bool = False, n_threads: int = threads):
+        def call():
+            student.threads, student.precision = n_threads, precision  # Matcher.match applies both
+            with dense_coarse(student) if dense else contextlib.nullcontext():
+                return student.match(a, b)
+        return call
+
+    other = 2 if resolve_threads(threads) == 1 else 1
+    fns = {"fp32": run("fp32"), "bf16": run("bf16"), "fp32 dense (baseline)": run("fp32", True),
+           "bf16 dense (baseline)": run("bf16", True), f"fp32 {other} thread(s)": run("fp32", n_threads=other)}
+    ms, out = interleaved(fns, repeats)
+    student.threads, student.precision = threads, "fp32"
+    print(f"lite student, Matcher.match, Middlebury pair 640x480, threshold {student.match_threshold}")
+    for name in fns:
+        print(f"  {name:24s} {ms[name]:8.1f} ms = {1000 / ms[name]:5.2f} pairs/s  {len(out[name]):6d} matches")
+    for precision in ("fp32", "bf16"):
+        same = same_matches(out[precision], out[f"{precision} dense (baseline)"])
+        print(f"  streamed == dense matches ({precision}): {same}")
+    return ms, student, (a, b)
+
+
+def same_matches(r0, r1) -> bool:
+    """The same matches up to order (`Matcher.match` sorts by confidence; equal ones may swap)."""
+    if len(r0) != len(r1):
+        return False
+    o0, o1 = (np.lexsort(r.keypoints0.T) for r in (r0, r1))
+    return bool(np.array_equal(r0.keypoints0[o0], r1.keypoints0[o1])
+                and np.allclose(r0.keypoints1[o0], r1.keypoints1[o1], atol=1e-3))
 
 
 def kornia_twin(matcher: Matcher, threshold: float):
@@ -44,108 +133,104 @@ def kornia_twin(matcher: Matcher, threshold: float):
            "fine": {**default_cfg["fine"], "d_model": c.d_fine, "d_ffn": c.d_fine, "nhead": c.fine_nhead,
                     "layer_names": ["self", "cross"] * c.fine_layers}}
     model = LoFTR(pretrained=None, config=cfg)
-    if c.in_channels != 1:
-        model.backbone.conv1 = torch.nn.Conv2d(c.in_channels, c.initial_dim, 7, 2, 3, bias=False)
     model.load_state_dict({k: v.clone() for k, v in matcher.model.state_dict().items()})
     return model.eval()
 
 
-def timed(fn, repeats: int) -> float:
-    """Median ms of `repeats` calls after one warm-up."""
-    return interleaved({"fn": fn}, repeats)[0]["fn"]
+def bench_full_vs_kornia(repeats: int, threads: int) -> float:
+    torch.manual_seed(0)
+    full = Matcher(preset("full"), in_channels=1, resize_long_side=None, match_threshold=0.0, threads=threads)
+    ref = kornia_twin(full, 0.0)
+    a, b = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in load_pair(640, 480))
+    x0, x1 = (torch.from_numpy(im)[None, None].float() / 255 for im in (a, b))
 
-
-def interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
-    """Each function once as a warm-up, then `repeats` rounds calling each in turn, so that the machine's
-    drift hits all of them alike. -> (median ms per name, last result per name)."""
-    out = {name: fn() for name, fn in fns.items()}
-    times: dict = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t = time.perf_counter()
-            out[name] = fn()
-            times[name].append(1000 * (time.perf_counter() - t))
-    return {name: statistics.median(v) for name, v in times.items()}, out
-
-
-def network_inputs(matcher: Matcher, image0: np.ndarray, image1: np.ndarray):
-    c = matcher.config.in_channels
-    return tuple(normalise_images(torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255, c)
-                 for im in (image0, image1))
-
-
-def compare(matcher: Matcher, pairs, threshold: float, repeats: int) -> dict:
-    """ours fp32 / bf16 and kornia on the same network inputs, interleaved: median ms over the pairs,
-    mean matches."""
-    ref = kornia_twin(matcher, threshold)
-
-    def bf16(*x):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            return matcher.model(*x, match_threshold=threshold)
-
-    rows: dict = {"ours fp32": [], "ours bf16": [], "kornia": []}
-    counts: dict = {k: [] for k in rows}
-    for image0, image1 in pairs:
-        x0, x1 = network_inputs(matcher, image0, image1)
-        ours = tuple(x.contiguous(memory_format=torch.channels_last) for x in (x0, x1))
+    def kornia():
         with torch.inference_mode():
-            ms, out = interleaved({"ours fp32": lambda: matcher.model(*ours, match_threshold=threshold),
-                                   "ours bf16": lambda: bf16(*ours),
-                                   "kornia": lambda: ref({"image0": x0, "image1": x1})}, repeats)
-        for name in rows:
-            rows[name].append(ms[name])
-            counts[name].append(len(out[name]["keypoints0"]) if name == "kornia" else out[name].b_ids.numel())
-    return {k: (statistics.median(v), statistics.mean(counts[k])) for k, v in rows.items()}
+            return ref({"image0": x0, "image1": x1})
+
+    ms, out = interleaved({"ours fp32": lambda: full.match(a, b), "kornia fp32": kornia}, repeats)
+    ratio = ms["ours fp32"] / ms["kornia fp32"]
+    print("full, seeded random weights, Middlebury pair 640x480 grey, threshold 0 (every mutual pair refined)")
+    print(f"  ours fp32   {ms['ours fp32']:8.1f} ms/pair  {len(out['ours fp32']):6d} matches  {ratio:.2f}x kornia")
+    print(f"  kornia fp32 {ms['kornia fp32']:8.1f} ms/pair  {len(out['kornia fp32']['keypoints0']):6d} matches")
+    return ratio
 
 
-def report(title: str, result: dict) -> float:
-    kornia = result["kornia"][0]
-    print(title)
-    for name, (ms, n) in result.items():
-        print(f"  {name:10s} {ms:8.1f} ms/pair  {ms / kornia:5.2f}x kornia  {n:7.0f} matches")
-    return result["ours fp32"][0] / kornia
+def child(width: int, height: int, dense: bool, threads: int) -> None:
+    """One full-config match at width x height in this fresh process; prints JSON (ms, matches, peak RSS)."""
+    warnings.simplefilter("ignore")
+    torch.manual_seed(0)
+    full = Matcher(preset("full"), in_channels=1, resize_long_side=None, threads=threads)
+    a, b = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in load_pair(width, height))
+    with dense_coarse(full) if dense else contextlib.nullcontext():
+        t = time.perf_counter()
+        n = len(full.match(a, b))
+        ms = 1000 * (time.perf_counter() - t)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
+    print(json.dumps({"ms": ms, "matches": n, "peak_rss": rss}))
+
+
+def run_child(width: int, height: int, dense: bool, threads: int) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(width), str(height), "--threads", str(threads)]
+    out = subprocess.run(cmd + (["--dense"] if dense else []), capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_memory(threads: int) -> tuple[bool, bool]:
+    rows = {"1600x1200 streamed": (1600, 1200, False), "1280x960 streamed": (1280, 960, False),
+            "1280x960 dense (baseline)": (1280, 960, True)}
+    print("full, seeded random weights, default threshold, Middlebury pair scaled up, one match per fresh process")
+    res = {}
+    for name, (w, h, dense) in rows.items():
+        r = res[name] = run_child(w, h, dense, threads)
+        r["ms_per_mp"] = r["ms"] / (w * h / 1e6)
+        print(f"  {name:26s} peak RSS {r['peak_rss'] / GiB:5.2f} GiB  {r['ms']:8.0f} ms = "
+              f"{r['ms_per_mp']:6.0f} ms/MP  {r['matches']:5d} matches")
+    big, base = res["1600x1200 streamed"], res["1280x960 dense (baseline)"]
+    return big["peak_rss"] < 4 * GiB, big["ms_per_mp"] <= base["ms_per_mp"]
+
+
+def profile(student: Matcher, pair: tuple[np.ndarray, np.ndarray], top: int = 15) -> None:
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+    student.match(*pair)
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        student.match(*pair)
+    print(f"profile of one lite fp32 Matcher.match at 640x480 (top {top} by self CPU time)")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads (0 = the Matcher's auto: one per core less one); a row with the other count")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--pairs", type=int, default=4, help="held-out synthetic pairs for the lite student")
-    ap.add_argument("--skip-full", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="print the top operators of one lite match")
+    ap.add_argument("--skip-full", action="store_true", help="skip full vs kornia")
+    ap.add_argument("--skip-memory", action="store_true", help="skip the high-resolution subprocess rows")
+    ap.add_argument("--child", nargs=2, type=int, metavar=("W", "H"), help=argparse.SUPPRESS)
+    ap.add_argument("--dense", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(resolve_threads(args.threads))
+    if args.child:
+        return child(*args.child, args.dense, args.threads)
     warnings.simplefilter("ignore")
-    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeats} after a warm-up, "
-          "ours and kornia interleaved")
-
-    from stfm_core.data.synthetic import VALIDATION_SEEDS, SyntheticScenes
-    scenes = SyntheticScenes(size=(320, 240))
-    pairs = [(p.image0, p.image1) for p in map(scenes.render_pair, list(VALIDATION_SEEDS)[:args.pairs])]
-    student = Matcher.from_pretrained()
-    lite = compare(student, pairs, student.config.match_threshold, args.repeats)
-    report(f"lite student 320x240, {args.pairs} held-out synthetic pairs, threshold "
-           f"{student.config.match_threshold}", lite)
-    api = [timed(lambda: student.match(a, b), args.repeats) for a, b in pairs]
-    api_ms = statistics.median(api)
-    print(f"  Matcher.match (numpy in, pixels out): {api_ms:.1f} ms = {1000 / api_ms:.1f} pairs/s (fp32)")
-    student.precision = "bf16"
-    api_bf16 = statistics.median([timed(lambda: student.match(a, b), args.repeats) for a, b in pairs])
-    print(f"  Matcher.match, precision='bf16': {api_bf16:.1f} ms = {1000 / api_bf16:.1f} pairs/s")
-
-    ratios = {}
-    if not args.skip_full:
-        torch.manual_seed(0)
-        full = Matcher(preset("full"), in_channels=1, resize_long_side=None)
-        big = SyntheticScenes(size=(640, 480)).render_pair(VALIDATION_SEEDS[0])
-        pair = [(big.image0, big.image1)]
-        for label, thr in (("default threshold", full.config.match_threshold),
-                           ("every mutual nearest pair", EVERY_MUTUAL)):
-            ratios[label] = report(f"full 640x480, seeded random weights, {label} ({thr:g})",
-                                   compare(full, pair, thr, args.repeats))
-    print("targets: lite Matcher.match >= 10 pairs/s fp32: "
-          f"{'met' if api_ms <= 100 else 'NOT met'} ({1000 / api_ms:.1f})")
-    for label, ratio in ratios.items():
-        print(f"         full ours/kornia <= 0.60 fp32, {label}: {'met' if ratio <= 0.6 else 'NOT met'} ({ratio:.2f})")
+    print(f"torch {torch.__version__}, {resolve_threads(args.threads)} thread(s), median of {args.repeats} "
+          "after a warm-up, rows interleaved")
+    lite_ms, student, pair = bench_lite(args.repeats, args.threads)
+    if args.profile:
+        profile(student, pair)
+    ratio = None if args.skip_full else bench_full_vs_kornia(args.repeats, args.threads)
+    memory = None if args.skip_memory else bench_memory(args.threads)
+    print("targets")
+    for name, need in (("fp32", 3.0), ("bf16", 5.0)):
+        rate, base = 1000 / lite_ms[name], 1000 / lite_ms[f"{name} dense (baseline)"]
+        print(f"  lite {name} >= {need:g} pairs/s: {verdict(rate >= need)} ({rate:.2f}; dense baseline {base:.2f})")
+    if ratio is not None:
+        print(f"  full ours <= 0.5x kornia fp32 at threshold 0: {verdict(ratio <= 0.5)} ({ratio:.2f}x)")
+    if memory is not None:
+        print(f"  full 1600x1200 peak RSS < 4 GiB: {verdict(memory[0])}")
+        print(f"  full 1600x1200 ms/MP <= dense 1280x960 ms/MP: {verdict(memory[1])}")
 
 
 if __name__ == "__main__":

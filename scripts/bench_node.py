@@ -6,11 +6,9 @@ the node's processing rate, end-to-end latency percentiles (publish stamp -> mat
 drops, RSS of the node process over time, and the node's cost per pair beyond the model call, with
 the model time measured in the same run (the node reports each stage on /diagnostics).
 
-    .venv/bin/python scripts/bench_node.py                      # embedded weights if present
+    .venv/bin/python scripts/bench_node.py                      # the embedded student
     .venv/bin/python scripts/bench_node.py --weights ckpt.pt --duration 20 --plot bench.png
-
-Without embedded weights and without --weights it benchmarks an untrained lite model (same
-architecture and cost; it says so), since the point is the node, not the matches.
+    .venv/bin/python scripts/bench_node.py --weights sift       # any stfm_core.matchers.load_matcher name
 """
 
 from __future__ import annotations
@@ -22,7 +20,6 @@ import sys
 import tempfile
 import threading
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -44,10 +41,9 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from stfm_core import Matcher  # noqa: E402
-from stfm_core.errors import MissingWeightsError  # noqa: E402
+from stfm_core.matchers import describe  # noqa: E402
 from stfm_ros.conversions import ns_to_stamp, numpy_to_image, stamp_to_ns  # noqa: E402
-from stfm_ros.messages import diagnostic_values  # noqa: E402
+from stfm_ros.messages import diagnostic_values, diagnostics_name  # noqa: E402
 from stfm_ros.monitor import STAGES  # noqa: E402
 
 WARM_UP_S = 5.0  # excluded from the latency statistics (first model calls, DDS discovery)
@@ -61,23 +57,6 @@ def textured_pair(width: int, height: int, shift: int = 12) -> tuple[np.ndarray,
                              interpolation=cv2.INTER_CUBIC) for cells in (8, 32, 128))
     texture = (255 * (texture - texture.min()) / np.ptp(texture)).astype(np.uint8)
     return np.ascontiguousarray(texture[:, :width]), np.ascontiguousarray(texture[:, shift:])
-
-
-def resolve_weights(requested: Optional[str], workdir: Path) -> tuple[str, str]:
-    """(value for the weights parameter, description)."""
-    if requested:
-        return requested, requested
-    try:
-        Matcher.from_pretrained()
-        return "", "embedded student"
-    except MissingWeightsError:
-        import torch
-
-        path = workdir / "untrained_lite.pt"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            torch.save(Matcher("lite").model.state_dict(), path)
-        return str(path), "UNTRAINED lite student (no embedded weights yet; same cost per pair)"
 
 
 @dataclass
@@ -105,14 +84,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--rate", type=float, default=30.0, help="pairs per second")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--weights", default=None, help="checkpoint (default: embedded, else untrained lite)")
+    parser.add_argument("--weights", default="", help="the node's weights parameter: a checkpoint or a matcher name "
+                        "(default: the embedded student)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="extra node parameter, repeatable (e.g. resize_long_side:=640)")
     parser.add_argument("--plot", type=Path, default=Path("bench_node.png"), help="figure to write")
     args = parser.parse_args(argv)
 
     workdir = Path(tempfile.mkdtemp(prefix="stfm_bench_"))
-    weights, weights_text = resolve_weights(args.weights, workdir)
+    weights, weights_text = args.weights, describe(args.weights)
     namespace = f"/stfm_bench_{os.getpid()}"
     ros_args = ["-r", f"__ns:={namespace}", "-p", f"weights:={weights}"]
     for extra in args.param:
@@ -127,7 +107,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     bench = rclpy.create_node("stfm_bench", namespace=namespace)
     obs = Observations()
     t_start = [time.monotonic()]
-    diag_name = f"{namespace}/matcher_node: matching"
+    diag_name = diagnostics_name(f"{namespace}/matcher_node")
 
     def on_matches(msg: PointCloud2) -> None:
         latency = (bench.get_clock().now().nanoseconds - stamp_to_ns(msg.header.stamp)) * 1e-9

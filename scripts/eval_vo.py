@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
-"""Visual odometry of the stfm front end on the real sequences with ground truth, beside SIFT.
+"""Visual odometry of the stfm front end on the real sequences with ground truth, beside SIFT and the peers.
 
-    .venv/bin/python scripts/eval_vo.py                                   # embedded student + SIFT
-    .venv/bin/python scripts/eval_vo.py --weights runs/x/model.pt --max-frames 10
-    .venv/bin/python scripts/eval_vo.py --methods sift --sequences fr2_desk,KITTI_sequence_1
+    .venv/bin/python scripts/eval_vo.py --data ../shared/data              # embedded student + SIFT
+    .venv/bin/python scripts/eval_vo.py --data ../shared/data --weights runs/x/model.pt --max-frames 10
+    .venv/bin/python scripts/eval_vo.py --data ../shared/data --methods sift --sequences fr2_desk,KITTI_sequence_1
+    .venv/bin/python scripts/eval_vo.py --data ../shared/data --methods stfm,sift,xfeat_lighterglue,aliked_lightglue
 
 Runs `stfm_core.frontend.FrontEnd` over TUM fr2_desk (RGB, scale-free), TUM fr1_xyz (RGB-D,
 metric: 2 frames only) and the three KITTI clips (gray, scale-free), once per matcher in the same
-run, and prints per sequence and matcher:
+run (any of VO_METHODS, loaded by stfm_core.matchers.load_matcher), and prints per sequence and matcher:
   * tracking: frames per status (VALID / FEW_MATCHES / LOW_PARALLAX / LOST), keyframes, mean
     track length (frames per track id), seconds per frame;
   * evo APE (translation RMSE, m) and RPE between consecutive frames (translation RMSE, m;
@@ -29,7 +30,6 @@ import json
 import math
 import sys
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional
@@ -42,9 +42,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from stfm_core.errors import StfmError  # noqa: E402
 from stfm_core.evaluation.readers.kitti import KittiOdometryReader  # noqa: E402
 from stfm_core.evaluation.readers.tum import TumRgbdReader  # noqa: E402
-from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, SiftMatcher, TrackingStatus  # noqa: E402
-from stfm_core.frontend.types import PairMatcher  # noqa: E402
-from stfm_core.geometry import relative_pose_error, rotation_to_quaternion, se3_inverse  # noqa: E402
+from stfm_core.evaluation.trajectory import align_trajectory, consecutive_pose_errors, trajectory_error  # noqa: E402
+from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, TrackingStatus  # noqa: E402
+from stfm_core.geometry import rotation_to_quaternion, se3_inverse  # noqa: E402
+from stfm_core.image_io import read_rgb  # noqa: E402
+from stfm_core.matchers import PairMatcher, load_matcher  # noqa: E402
 
 KITTI_FPS = 10.0  # the clips carry no time stamps; KITTI odometry runs at 10 Hz
 
@@ -71,21 +73,19 @@ class Sequence:
 # -- data ------------------------------------------------------------------------------------------
 def tum_sequence(folder: Path, max_frames: Optional[int]) -> Sequence:
     """Frames of a TUM folder with their nearest GT pose (the evaluation reader's association)."""
-    frames = TumRgbdReader._frames(folder)[:max_frames]
+    frames = TumRgbdReader.sequence_frames(folder)[:max_frames]
     has_depth = bool(frames) and all(f.depth is not None for f in frames)
 
     def load() -> Iterator[SequenceFrame]:
         for f in frames:
-            image, depth = TumRgbdReader._image_and_depth(f)
+            image, depth = TumRgbdReader.load_frame(f)
             yield SequenceFrame(float(f.rgb.stem), image, depth, f.camera.K, f.T_w_c)
 
     return Sequence(f"tum/{folder.name}", has_depth, len(frames), load)
 
 
 def kitti_sequence(folder: Path, max_frames: Optional[int]) -> Sequence:
-    from stfm_core.evaluation.readers.base import read_rgb
-
-    seq = KittiOdometryReader._read_sequence(folder)
+    seq = KittiOdometryReader.read_sequence(folder)
     images = seq.images[:max_frames]
 
     def load() -> Iterator[SequenceFrame]:
@@ -154,54 +154,7 @@ def run_frontend(sequence: Sequence, method: str, matcher: PairMatcher, use_dept
         seconds_per_frame=elapsed / len(results))
 
 
-# -- metrics ---------------------------------------------------------------------------------------
-def evo_trajectory(stamps: np.ndarray, poses: np.ndarray):
-    from evo.core.trajectory import PoseTrajectory3D
-
-    quat_xyzw = np.stack([rotation_to_quaternion(T[:3, :3]) for T in poses])
-    return PoseTrajectory3D(positions_xyz=poses[:, :3, 3], orientations_quat_wxyz=quat_xyzw[:, [3, 0, 1, 2]],
-                            timestamps=stamps)
-
-
-def aligned(run: Run):
-    """(estimate, reference) evo trajectories, the estimate aligned as the module docstring says,
-    the scale applied, and the alignment used: "none" (metric), "sim3", "scale" (too few distinct
-    positions for Sim(3)), or "failed" (e.g. tracking lost throughout: compared unaligned)."""
-    from evo.core.geometry import GeometryException
-
-    est, ref = evo_trajectory(run.stamps, run.poses), evo_trajectory(run.stamps, run.gt)
-    if run.metric_scale or len(run.stamps) < 2:
-        return est, ref, 1.0, "none"
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            _, _, scale = est.align(ref, correct_scale=True)
-        return est, ref, float(scale), "sim3"
-    except GeometryException:
-        pass
-    # Sim(3) needs three non-collinear positions (short or partly stalled runs lack them); both
-    # trajectories start at the identity, so the least-squares scale about the origin remains.
-    p_est, p_ref = run.poses[:, :3, 3], run.gt[:, :3, 3]
-    norm = float(np.sum(p_est * p_est))
-    if norm == 0.0:
-        return est, ref, 1.0, "failed"
-    scale = float(np.sum(p_est * p_ref)) / norm
-    est.scale(scale)
-    return est, ref, scale, "scale"
-
-
-def pair_errors(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation and translation-direction errors (deg) of each consecutive-frame motion."""
-    rot, trans = [], []
-    for i in range(len(run.poses) - 1):
-        T = se3_inverse(run.poses[i + 1]) @ run.poses[i]  # T_i_to_i+1
-        T_gt = se3_inverse(run.gt[i + 1]) @ run.gt[i]
-        r_err, t_err = relative_pose_error(T[:3, :3], T[:3, 3], T_gt[:3, :3], T_gt[:3, 3])
-        rot.append(r_err)
-        trans.append(t_err if np.linalg.norm(T[:3, 3]) > 1e-9 else math.inf)
-    return np.array(rot), np.array(trans)
-
-
+# -- metrics (stfm_core.evaluation.trajectory: the same as stfm-replay --frontend reports) -----------
 @dataclass
 class Scores:
     sequence: str
@@ -225,33 +178,17 @@ class Scores:
 
 
 def score(run: Run) -> Scores:
-    from evo.core import metrics
-
-    est, ref, scale, alignment = aligned(run)
-    nan = math.nan
-    ape = rpe_t = rpe_r = nan
-    if len(run.stamps) >= 2:
-        ape_metric = metrics.APE(metrics.PoseRelation.translation_part)
-        ape_metric.process_data((ref, est))
-        ape = ape_metric.get_statistic(metrics.StatisticsType.rmse)
-        for relation in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg):
-            rpe = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
-            rpe.process_data((ref, est))
-            value = rpe.get_statistic(metrics.StatisticsType.rmse)
-            rpe_t, rpe_r = (value, rpe_r) if relation is metrics.PoseRelation.translation_part else (rpe_t, value)
-    rot, trans = pair_errors(run)
-    path = float(np.sum(np.linalg.norm(np.diff(run.gt[:, :3, 3], axis=0), axis=1)))
-    end = scale * run.poses[-1, :3, 3] - run.gt[-1, :3, 3]  # shared first pose (identity)
+    error = trajectory_error(run.stamps, run.poses, run.gt, run.metric_scale)
+    rot, trans = consecutive_pose_errors(run.poses, run.gt)
     counts = {s: run.statuses.count(s.name) for s in TrackingStatus}
     return Scores(
         sequence=run.sequence, method=run.method, mode="metric" if run.metric_scale else "scale-free",
-        alignment=alignment, frames=len(run.stamps), valid=counts[TrackingStatus.VALID],
+        alignment=error.alignment, frames=error.frames, valid=counts[TrackingStatus.VALID],
         few=counts[TrackingStatus.FEW_MATCHES],
         low_parallax=counts[TrackingStatus.LOW_PARALLAX], lost=counts[TrackingStatus.LOST], keyframes=run.keyframes,
-        track_length=run.mean_track_length, ape_m=float(ape), rpe_trans_m=float(rpe_t), rpe_rot_deg=float(rpe_r),
-        pair_rot_deg=float(np.median(rot)) if len(rot) else nan,
-        pair_trans_deg=float(np.median(trans)) if len(trans) else nan,
-        drift_pct=100.0 * float(np.linalg.norm(end)) / path if path > 0 else nan, s_per_frame=run.seconds_per_frame)
+        track_length=run.mean_track_length, ape_m=error.ape_rmse, rpe_trans_m=error.rpe_translation_rmse,
+        rpe_rot_deg=error.rpe_rotation_rmse_deg, pair_rot_deg=float(np.median(rot)),
+        pair_trans_deg=float(np.median(trans)), drift_pct=error.drift_pct, s_per_frame=run.seconds_per_frame)
 
 
 # -- output ----------------------------------------------------------------------------------------
@@ -301,9 +238,9 @@ def plot(runs: list[Run], path: Path) -> None:
         gt = group[0].gt[:, :3, 3]
         ax.plot(gt[:, 0], gt[:, 2], "k-", lw=2, label="ground truth")
         for r in group:
-            est, _, _, alignment = aligned(r)
-            xyz = est.positions_xyz
-            label = f"{r.method} ({'metric' if r.metric_scale else alignment})"
+            aligned = align_trajectory(r.stamps, r.poses, r.gt, r.metric_scale)
+            xyz = aligned.estimate.positions_xyz
+            label = f"{r.method} ({'metric' if r.metric_scale else aligned.alignment})"
             ax.plot(xyz[:, 0], xyz[:, 2], "o-", ms=2, lw=1, label=label)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("x (m)")
@@ -317,33 +254,34 @@ def plot(runs: list[Run], path: Path) -> None:
 
 
 # -- main ------------------------------------------------------------------------------------------
+VO_METHODS = ("stfm", "sift", "orb", "xfeat", "xfeat_star", "xfeat_lighterglue", "aliked_lightglue")
+
+
 def make_matchers(methods: list[str], weights: Optional[Path],
                   resize_long_side: Optional[int]) -> dict[str, PairMatcher]:
+    """Method name -> matcher, by `stfm_core.matchers.load_matcher` ("stfm": the embedded student or
+    ``weights``, at ``resize_long_side`` if given; the others at full size with their defaults)."""
+    from stfm_core.errors import StfmError
+
+    unknown = [m for m in methods if m not in VO_METHODS]
+    if unknown:
+        raise SystemExit(f"unknown methods {unknown}; choose from {', '.join(VO_METHODS)}")
     matchers: dict[str, PairMatcher] = {}
     for method in methods:
-        if method == "sift":
-            matchers["sift"] = SiftMatcher()
-        elif method == "stfm":
-            from stfm_core import Matcher
-            from stfm_core.errors import CheckpointError
-
-            try:
-                matcher = Matcher.from_pretrained(weights)
-            except CheckpointError as exc:
-                raise SystemExit(f"cannot load the stfm matcher: {exc}\n"
-                                 "pass --weights CHECKPOINT, or --methods sift for the baseline alone") from None
-            if resize_long_side is not None:
-                matcher.resize_long_side = resize_long_side
-            matchers["stfm"] = matcher
-        else:
-            raise SystemExit(f"unknown method {method!r}; choose from stfm, sift")
+        settings = {"resize_long_side": resize_long_side} if method == "stfm" and resize_long_side else {}
+        try:
+            matchers[method] = load_matcher((weights or "student") if method == "stfm" else method, **settings)
+        except StfmError as exc:
+            raise SystemExit(f"cannot load {method}: {exc}") from None
     return matchers
 
 
 def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, default=Path("/work/shared/data"))
-    parser.add_argument("--methods", default="stfm,sift", help="comma-separated: stfm, sift")
+    parser.add_argument("--data", type=Path, required=True, metavar="DIR",
+                        help="the shared evaluation data (holds tum-rgbd/ and kitti-odometry/), e.g. ../shared/data")
+    parser.add_argument("--methods", default="stfm,sift",
+                        help=f"comma-separated, from: {', '.join(VO_METHODS)} (the peers need requirements-peers.txt)")
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint for stfm (default: embedded student)")
     parser.add_argument("--resize-long-side", type=int, default=None, help="stfm working resolution override")
     parser.add_argument("--sequences", default=None, help="comma-separated subset (default: all)")
@@ -370,8 +308,12 @@ def main(argv: Optional[list[str]] = None) -> int:
 
     runs: list[Run] = []
     for sequence in sequences:
+        if sequence.num_frames < 2:
+            print(f"skipping {sequence.name}: {sequence.num_frames} frame(s) with ground truth, 2 needed",
+                  file=sys.stderr)
+            continue
         for method, matcher in matchers.items():
-            if getattr(matcher, "is_teacher", False) and not sequence.has_depth:
+            if matcher.is_teacher and not sequence.has_depth:
                 print(f"skipping {sequence.name} for {method}: the RGB-D teacher needs depth", file=sys.stderr)
                 continue
             use_depth = sequence.has_depth and not args.scale_free

@@ -1,18 +1,30 @@
 #!/usr/bin/env bash
-# One shot on a GPU machine: set up the venv if needed, train the teacher then the distilled student
-# for a fixed wall time each, bf16 autocast on CUDA, and leave model.pt files under runs/gpu/.
-#   scripts/train_gpu.sh [TEACHER_MINUTES] [STUDENT_MINUTES] [GPUS]
-# Resumable: run it again and both stages continue from their last checkpoint.
+# One prepared training run on a GPU machine, with that machine's own python3 and PYTHONPATH=. (no venv,
+# no package registry needed): fine-tune the student at 640x480 on data mix v2 for a fixed wall time,
+# bf16 autocast on CUDA, checkpoints every 2 minutes; bring OUT/model.pt back.
+#   scripts/train_gpu.sh [MINUTES] [GPUS] [OUT] [INIT]
+# Resumable: run it again with the same OUT and it continues from OUT/last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-TEACHER_MIN=${1:-5}
-STUDENT_MIN=${2:-5}
-GPUS=${3:-1}
-make venv >/dev/null
+MINUTES=${1:-5}
+GPUS=${2:-1}
+OUT=${3:-runs/gpu/student}
+INIT=${4:-stfm_core/weights/student_lite.pt}
+PY=${PYTHON:-python3}
+export PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH}
+if ! "$PY" -c "import torch, cv2, numpy, tqdm" 2>/dev/null; then
+  echo "train_gpu.sh: $PY lacks one of torch, opencv (cv2), numpy, tqdm" >&2
+  exit 2
+fi
 PHOTOS=../shared/data/train-photos
-TEX=$([ -d "$PHOTOS" ] && echo "--texture-dir $PHOTOS" || echo "")
-RUN=".venv/bin/python -m torch.distributed.run --standalone --nproc_per_node $GPUS -m stfm_core.cli train"
-COMMON="--batch-size 8 --workers 6 --steps 20000 --warmup 300 --val-every 1000 --resume $TEX"
-$RUN teacher --out runs/gpu/teacher --minutes "$TEACHER_MIN" $COMMON
-$RUN student --teacher runs/gpu/teacher/model.pt --out runs/gpu/student --minutes "$STUDENT_MIN" $COMMON
-ls -l runs/gpu/teacher/model.pt runs/gpu/student/model.pt
+TEX=()
+[ -d "$PHOTOS" ] && TEX=(--texture-dir "$PHOTOS")
+WORKERS=$(( $(nproc) / GPUS - 1 ))
+[ "$WORKERS" -lt 1 ] && WORKERS=1
+# Ground-truth supervision only: the embedded teacher was trained at 320x240 on rooms (before the fp32
+# fix of the fine level) and has not seen streets, rotations or scale changes (see the model card).
+"$PY" -m torch.distributed.run --standalone --nproc_per_node "$GPUS" -m stfm_core.cli train student \
+  --unimodal --init "$INIT" --out "$OUT" --size 640 480 --data-mix v2 --batch-size 8 --workers "$WORKERS" \
+  --lr 4e-4 --warmup 100 --steps 20000 --minutes "$MINUTES" --checkpoint-minutes 2 --val-every 1000 \
+  --val-pairs 32 --resume "${TEX[@]}"
+ls -l "$OUT/model.pt"

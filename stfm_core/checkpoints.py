@@ -61,7 +61,8 @@ def read_file(path: Union[str, Path]) -> Any:
 
 
 def load_checkpoint(path: Union[str, Path], **overrides: Any) -> LoadedCheckpoint:
-    """Read any supported checkpoint and infer its config; `overrides` replace config fields."""
+    """Read any supported checkpoint and infer its config; `overrides` replace config fields or match
+    settings."""
     raw = read_file(path)
     if not isinstance(raw, Mapping):
         raise CheckpointError(f"{path}: expected a dict of tensors, found {type(raw).__name__}")
@@ -87,9 +88,9 @@ def load_checkpoint(path: Union[str, Path], **overrides: Any) -> LoadedCheckpoin
         config = ModelConfig.from_dict({**stored_config, **_architecture(inferred)})
     else:
         # Shapes cannot tell the positional encoding; every released LoFTR / 3DG-STFM checkpoint but
-        # LoFTR's indoor_ds_new uses the buggy one, so that is the default for foreign files.
-        config = inferred.replace(temp_bug_fix=False,
-                                  resize_long_side=640 if inferred.block_dims == (128, 196, 256) else 320)
+        # LoFTR's indoor_ds_new uses the buggy one, so that is the default for foreign files. Match
+        # settings: the defaults (stfm_core.settings).
+        config = inferred.replace(temp_bug_fix=False)
     if overrides:
         config = config.replace(**overrides)
     return LoadedCheckpoint(state, config, source, meta)
@@ -118,7 +119,8 @@ def infer_config(state: Mapping[str, Tensor], path: Union[str, Path] = "<state d
         return tuple(state[key].shape)
 
     conv1 = shape("backbone.conv1.weight")
-    dims = tuple(shape(f"backbone.layer{i}.0.conv1.weight")[0] for i in (1, 2, 3))
+    dims = (shape("backbone.layer1.0.conv1.weight")[0], shape("backbone.layer2.0.conv1.weight")[0],
+            shape("backbone.layer3.0.conv1.weight")[0])
     coarse = _count_layers(state, "loftr_coarse.layers.")
     fine = _count_layers(state, "loftr_fine.layers.")
     if coarse % 2 or fine % 2 or coarse == 0 or fine == 0:

@@ -6,6 +6,8 @@ import importlib
 import sys
 from typing import Optional
 
+from stfm_core.errors import MissingDependencyError
+
 COMMANDS = {
     "train": ("stfm_core.training.cli", "train the RGB-D teacher or the distilled student"),
     "eval": ("stfm_core.evaluation.cli", "evaluate matchers on real data sets (pose / homography protocols)"),
@@ -22,7 +24,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         lines = [f"  {name:8s} {help_}" for name, (_, help_) in COMMANDS.items()]
         print("usage: stfm <command> [options]\n\ncommands:\n" + "\n".join(lines))
         return 0 if argv and argv[0] in ("-h", "--help") else 2
-    module = importlib.import_module(COMMANDS[argv[0]][0])
+    try:
+        module = importlib.import_module(COMMANDS[argv[0]][0])
+    except MissingDependencyError as exc:  # an extra this command needs is not installed
+        print(f"stfm {argv[0]}: error: {exc}", file=sys.stderr)
+        return 2
     return int(module.main(argv[1:]) or 0)
 
 

@@ -9,25 +9,25 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Mapping
 
 from .errors import InputError
+from .settings import SETTINGS, MatchSettings
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture and default matching settings of one model.
+    """Architecture of one model, and the matching settings it is used with by default.
 
     Architecture fields (fixed once a model is built): `in_channels` (1 grey = LoFTR, 3 RGB = student,
     4 RGB-D = teacher), `initial_dim` and `block_dims` (backbone widths; the coarse transformer works at
     `block_dims[2]` channels and the fine one at `block_dims[0]`), layer counts and head counts,
     `temp_bug_fix` (False reproduces the positional encoding the released checkpoints were trained with),
-    `concat_coarse_feat`.
+    `concat_coarse_feat`, `dsmax_temperature` (tau of the dual softmax the model was trained with).
 
-    Matching settings (defaults; a live `Matcher` may change them between calls): `match_threshold`
-    (theta_c), `border_rm` (coarse cells ignored at the border), `dsmax_temperature` (tau of the dual
-    softmax), `window_size` (w of the fine window: odd, 3..9), `resize_long_side` (None keeps the input
-    size), `max_matches` (None keeps all).
+    `match`: the `MatchSettings` a `Matcher` of this model starts with (stfm_core.settings defines them,
+    their ranges and defaults); `replace` and `from_dict` take their names too. The network and the
+    trainer read `match_threshold`, `border_rm` and `window_size` through the properties below.
     """
 
     in_channels: int = 3
@@ -39,12 +39,8 @@ class ModelConfig:
     fine_nhead: int = 8
     temp_bug_fix: bool = True
     concat_coarse_feat: bool = True
-    match_threshold: float = 0.2
-    border_rm: int = 2
     dsmax_temperature: float = 0.1
-    window_size: int = 5
-    resize_long_side: Optional[int] = 640
-    max_matches: Optional[int] = None
+    match: MatchSettings = MatchSettings()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_dims", tuple(int(d) for d in self.block_dims))
@@ -58,8 +54,8 @@ class ModelConfig:
                                  ("fine", self.d_fine, self.fine_nhead)):
             if dim % heads:
                 raise InputError(f"{name} width {dim} is not divisible by {heads} heads")
-        validate_match_settings(self.match_threshold, self.border_rm, self.window_size,
-                                self.resize_long_side, self.max_matches)
+        if not isinstance(self.match, MatchSettings):
+            raise InputError(f"match must be MatchSettings, got {type(self.match).__name__}")
 
     @property
     def d_coarse(self) -> int:
@@ -75,12 +71,28 @@ class ModelConfig:
     def is_teacher(self) -> bool:
         return self.in_channels == 4
 
+    @property
+    def match_threshold(self) -> float:
+        return self.match.match_threshold
+
+    @property
+    def border_rm(self) -> int:
+        return self.match.border_rm
+
+    @property
+    def window_size(self) -> int:
+        return self.match.window_size
+
     def replace(self, **overrides: Any) -> "ModelConfig":
-        """A copy with some fields changed; unknown names are an error, not ignored."""
+        """A copy with some fields or match settings changed; unknown names are an error, not ignored."""
         known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(overrides) - known)
+        unknown = sorted(set(overrides) - known - set(SETTINGS))
         if unknown:
-            raise InputError(f"unknown config field(s) {unknown}; known: {sorted(known)}")
+            raise InputError(f"unknown config field(s) {unknown}; known: {sorted(known)} and the match "
+                             f"settings {list(SETTINGS)}")
+        settings = {k: overrides.pop(k) for k in list(overrides) if k in SETTINGS}
+        if settings:
+            overrides["match"] = overrides.get("match", self.match).replace(**settings)
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -89,25 +101,18 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: (tuple(v) if k == "block_dims" else v) for k, v in d.items() if k in known})
-
-
-def validate_match_settings(match_threshold: float, border_rm: int, window_size: int,
-                            resize_long_side: Optional[int], max_matches: Optional[int]) -> None:
-    """Raise InputError naming the first setting out of range."""
-    if not 0.0 <= float(match_threshold) <= 1.0:
-        raise InputError(f"match_threshold must be in [0, 1], got {match_threshold}")
-    if int(border_rm) != border_rm or border_rm < 0:
-        raise InputError(f"border_rm must be a non-negative integer, got {border_rm}")
-    if int(window_size) != window_size or window_size % 2 == 0 or not 3 <= window_size <= 9:
-        raise InputError(f"window_size must be odd and in 3..9, got {window_size}")
-    if resize_long_side is not None and (int(resize_long_side) != resize_long_side or resize_long_side < 64
-                                         or resize_long_side > 2048):
-        raise InputError(f"resize_long_side must be None or an integer in 64..2048, got {resize_long_side}")
-    if max_matches is not None and (int(max_matches) != max_matches or max_matches < 1):
-        raise InputError(f"max_matches must be None or a positive integer, got {max_matches}")
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        """The inverse of to_dict; unknown keys are ignored. Configs stored before MatchSettings existed
+        hold the settings as top-level keys: those are read, except `resize_long_side`, which was the
+        speed default of the time (320 for lite) rather than a property of the weights, so that such a
+        checkpoint matches at today's default resolution."""
+        known = {f.name for f in dataclasses.fields(cls)} - {"match"}
+        fields_: dict[str, Any] = {k: (tuple(v) if k == "block_dims" else v) for k, v in d.items() if k in known}
+        if isinstance(d.get("match"), Mapping):
+            match = MatchSettings.from_dict(d["match"])
+        else:
+            match = MatchSettings.from_dict({k: v for k, v in d.items() if k != "resize_long_side"})
+        return cls(**fields_, match=match)
 
 
 FULL = ModelConfig()
@@ -116,7 +121,7 @@ SLIM = ModelConfig(coarse_layers=2)
 # margin over 10. The embedded teacher keeps 32/64/128 (its checkpoint carries its own config):
 # distillation only needs its coarse scores and fine expectations, which do not depend on widths.
 LITE = ModelConfig(initial_dim=24, block_dims=(24, 32, 96), coarse_layers=2, coarse_nhead=8,
-                   fine_layers=1, fine_nhead=4, resize_long_side=320)
+                   fine_layers=1, fine_nhead=4)
 
 PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE}
 

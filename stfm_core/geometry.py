@@ -22,6 +22,8 @@ import numpy as np
 __all__ = [
     "RelativePose",
     "estimate_relative_pose",
+    "choose_decomposition",
+    "triangulated_depths",
     "estimate_pose_pnp",
     "relative_pose_error",
     "pose_auc",
@@ -80,6 +82,12 @@ def normalize_keypoints(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (pts - K[[0, 1], [2, 2]][None]) / K[[0, 1], [0, 1]][None]
 
 
+# Cheirality: a triangulated point counts as "in front" only within this many baselines of both
+# cameras. Beyond it the rays are parallel to within the matching noise (1000 baselines = 0.06 deg
+# of parallax, half a pixel at f = 500), so the sign of its depth says nothing about the pose.
+MAX_DEPTH_BASELINES = 1000.0
+
+
 def estimate_relative_pose(
     kpts0: np.ndarray,
     kpts1: np.ndarray,
@@ -90,10 +98,11 @@ def estimate_relative_pose(
 ) -> Optional[RelativePose]:
     """Relative pose from matches via the essential matrix (LoFTR's ``estimate_pose``).
 
-    kpts0, kpts1: (N, 2) pixels of image0 / image1; K0, K1: (3, 3).
+    kpts0, kpts1: (N, 2) pixels of image0 / image1 (undistorted); K0, K1: (3, 3).
     The RANSAC threshold is ``thresh_px`` divided by the mean focal length, applied in normalised
-    coordinates. When OpenCV returns several essential matrices, the one whose ``recoverPose``
-    (chirality check) keeps the most inliers wins.
+    coordinates. Of the four decompositions of each essential matrix OpenCV returns, the one with
+    the most RANSAC inliers in front of both cameras wins (`choose_decomposition`); the inliers
+    returned are the RANSAC inliers minus those that pose puts behind a camera.
     Returns None with fewer than 5 matches or when no essential matrix is found.
     """
     k0 = _as_points(kpts0, "kpts0")
@@ -122,16 +131,70 @@ def estimate_relative_pose(
         return None
     if E is None or mask is None:
         return None
+    ransac_inliers = mask.ravel() > 0
     best: Optional[RelativePose] = None
-    best_count = -1
+    best_score = (-1, -1)
     for E_i in np.split(E, len(E) // 3):
-        count, R, t, pose_mask = cv2.recoverPose(E_i, n0, n1, np.eye(3), 1e9, mask=mask.copy())
-        if count > best_count:
-            best_count = count
+        R, t, front, behind = choose_decomposition(E_i, n0[ransac_inliers], n1[ransac_inliers])
+        score = (int(front.sum()), -int(behind.sum()))
+        if score > best_score:
+            best_score = score
             inliers = np.zeros(len(k0), dtype=bool)
-            inliers[np.flatnonzero(keep)] = pose_mask.ravel() > 0
-            best = RelativePose(R=R, t=t[:, 0], inliers=inliers)
+            inliers[np.flatnonzero(keep)[ransac_inliers]] = ~behind
+            best = RelativePose(R=R, t=t, inliers=inliers)
     return best
+
+
+def choose_decomposition(
+    E: np.ndarray, n0: np.ndarray, n1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The decomposition (R (3, 3), unit t (3,)) of an essential matrix (3, 3) that puts the most
+    matches in front of both cameras, with the matches' (M,) bool ``front`` and ``behind`` masks.
+
+    n0, n1: (M, 2) normalised coordinates of the matches (RANSAC inliers). Done here rather than
+    by ``cv2.recoverPose``, which with OpenCV 5.1 keeps none of the points of small-motion pairs
+    (and then picks a rotation 180 degrees off). front: depth in (0, MAX_DEPTH_BASELINES] in both
+    cameras; behind: negative depth within that distance in either camera; points further away
+    (no usable parallax) are neither. Ties on ``front`` go to the fewest ``behind``.
+    """
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    t = t.ravel() / np.linalg.norm(t)
+    best: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = None
+    best_score = (-1, -1)
+    for R in (R1, R2):
+        for sign in (1.0, -1.0):
+            depth0, depth1 = triangulated_depths(n0, n1, R, sign * t)
+            near = (np.abs(depth0) <= MAX_DEPTH_BASELINES) & (np.abs(depth1) <= MAX_DEPTH_BASELINES)
+            front = near & (depth0 > 0) & (depth1 > 0)
+            behind = near & ~front
+            score = (int(front.sum()), -int(behind.sum()))
+            if score > best_score:
+                best_score, best = score, (R, sign * t, front, behind)
+    assert best is not None
+    return best
+
+
+def triangulated_depths(
+    n0: np.ndarray, n1: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Depths (M,), (M,) along z of each match in camera 0 and camera 1 under ``X1 = R X0 + t``.
+
+    n0, n1: (M, 2) normalised coordinates. Least squares on ``d1 x1 = d0 R x0 + t`` (the two
+    depths that bring the rays closest); parallel rays give +-inf-like values, never NaN.
+    """
+    x0 = np.concatenate([n0, np.ones((len(n0), 1))], axis=1) @ R.T  # rays of camera 0 in camera 1 axes
+    x1 = np.concatenate([n1, np.ones((len(n1), 1))], axis=1)
+    # Solve [x0r, -x1] [d0, d1]^T = -t per point via the 2x2 normal equations.
+    a = np.sum(x0 * x0, axis=1)
+    b = -np.sum(x0 * x1, axis=1)
+    c = np.sum(x1 * x1, axis=1)
+    r0 = -x0 @ t
+    r1 = x1 @ t
+    det = a * c - b * b
+    det = np.where(np.abs(det) < 1e-15, 1e-15, det)
+    depth0 = (c * r0 - b * r1) / det
+    depth1 = (a * r1 - b * r0) / det
+    return depth0, depth1
 
 
 def first_occurrences(points: np.ndarray) -> np.ndarray:
@@ -146,35 +209,45 @@ def first_occurrences(points: np.ndarray) -> np.ndarray:
 def estimate_pose_pnp(
     kpts0: np.ndarray,
     kpts1: np.ndarray,
-    depth0: np.ndarray,
+    depth0: Optional[np.ndarray],
     K0: np.ndarray,
     K1: np.ndarray,
     thresh_px: float = 2.0,
     confidence: float = 0.9999,
     min_matches: int = 6,
     max_iterations: int = 1000,
+    depth_at_kpts0: Optional[np.ndarray] = None,
 ) -> Optional[RelativePose]:
     """Metric relative pose by PnP-RANSAC: 3-D points of image0 (from depth0) against image1 pixels.
 
     kpts0, kpts1: (N, 2) pixels; depth0: (H0, W0) metres of image0, 0 / NaN / inf = invalid;
     K0, K1: (3, 3). Depth is sampled at the nearest pixel; matches outside the image or with invalid
-    depth are skipped (and reported as outliers). Returns RelativePose with metric t and
-    inliers (N,) over the input matches, or None with fewer than ``min_matches`` valid matches.
+    depth are skipped (and reported as outliers). depth_at_kpts0: (N,) depth of each match
+    instead of sampling depth0 (pass depth0=None), for keypoints that were moved after the depth
+    lookup (undistorted). Returns RelativePose with metric t and inliers (N,) over the input
+    matches, or None with fewer than ``min_matches`` valid matches.
     """
     k0 = _as_points(kpts0, "kpts0")
     k1 = _as_points(kpts1, "kpts1")
     if len(k0) != len(k1):
         raise ValueError(f"kpts0 and kpts1 differ in length: {len(k0)} vs {len(k1)}")
-    depth0 = np.asarray(depth0, dtype=np.float64)
-    if depth0.ndim != 2:
-        raise ValueError(f"depth0 must have shape (H, W), got {depth0.shape}")
-    h, w = depth0.shape
-    xi = np.round(k0[:, 0]).astype(np.int64)
-    yi = np.round(k0[:, 1]).astype(np.int64)
-    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    z = np.zeros(len(k0))
-    z[inside] = depth0[yi[inside], xi[inside]]
-    valid = inside & np.isfinite(z) & (z > 0)
+    if depth_at_kpts0 is not None:
+        z = np.asarray(depth_at_kpts0, dtype=np.float64).reshape(-1)
+        if len(z) != len(k0):
+            raise ValueError(f"depth_at_kpts0 has {len(z)} values for {len(k0)} matches")
+        inside = np.ones(len(k0), dtype=bool)
+    else:
+        depth0 = np.asarray(depth0, dtype=np.float64)
+        if depth0.ndim != 2:
+            raise ValueError(f"depth0 must have shape (H, W), got {depth0.shape}")
+        h, w = depth0.shape
+        xi = np.round(k0[:, 0]).astype(np.int64)
+        yi = np.round(k0[:, 1]).astype(np.int64)
+        inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        z = np.zeros(len(k0))
+        z[inside] = depth0[yi[inside], xi[inside]]
+    with np.errstate(invalid="ignore"):
+        valid = inside & np.isfinite(z) & (z > 0)
     if valid.sum() < max(min_matches, 4):
         return None
     rays = np.concatenate([normalize_keypoints(k0[valid], K0), np.ones((valid.sum(), 1))], axis=1)

@@ -262,7 +262,8 @@ class LossTerms:
 
     def as_floats(self) -> dict[str, float]:
         """Detached Python floats for logging, only for the terms that were computed."""
-        terms = {"total": self.total, "coarse": self.coarse, "fine": self.fine, "mqd": self.mqd, "attentive": self.attentive}
+        terms = {"total": self.total, "coarse": self.coarse, "fine": self.fine, "mqd": self.mqd,
+                 "attentive": self.attentive}
         return {name: float(value.detach()) for name, value in terms.items() if value is not None}
 
 

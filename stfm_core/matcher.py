@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,10 +12,11 @@ import numpy as np
 import torch
 
 from . import checkpoints
-from .config import ModelConfig, preset, validate_match_settings
+from .config import ModelConfig, preset
 from .errors import InputError, MissingWeightsError
 from .model import STFMNet
 from .preprocess import check_depth, check_image, normalise_images, prepare
+from .settings import MatchSettings, resolve_threads
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 EMBEDDED = {"student": "student_lite.pt", "teacher": "teacher_lite.pt"}
@@ -42,13 +42,31 @@ class MatchResult:
         return int(self.keypoints0.shape[0])
 
 
+class _Setting:
+    """A Matcher attribute that reads and writes one field of `Matcher.settings` (checked on write)."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, matcher: Optional["Matcher"], owner: type) -> Any:
+        return self if matcher is None else getattr(matcher.settings, self.name)
+
+    def __set__(self, matcher: "Matcher", value: Any) -> None:
+        matcher.settings = matcher.settings.replace(**{self.name: value})
+
+
 class Matcher:
     """3DG-STFM / LoFTR matcher for numpy images.
 
     `Matcher("lite" | "slim" | "full" | ModelConfig, **overrides)` builds an UNTRAINED model (for
-    training and benchmarks); `Matcher.from_pretrained()` loads the embedded student. The settings
-    `match_threshold`, `border_rm`, `window_size`, `max_matches`, `resize_long_side` and `precision`
-    ("fp32" | "bf16") are attributes and apply to the next `match` call.
+    training and benchmarks); `Matcher.from_pretrained()` loads the embedded student. `overrides`
+    are config fields or match settings (`Matcher.from_pretrained(threads=1, precision="bf16")`).
+    `settings` (a `stfm_core.settings.MatchSettings`: `match_threshold`, `window_size`, `border_rm`,
+    `max_matches`, `resize_long_side`, `precision`, `threads`) applies to the next `match` call; each
+    setting is also an attribute (`matcher.match_threshold = 0.3`), checked when it is set.
+    `threads` is applied to torch's process-wide thread count at each `match` call (0 = auto, see
+    `stfm_core.settings.resolve_threads`): a script that sets `torch.set_num_threads(n)` itself and
+    wants it kept passes `threads=n`.
 
     Example::
 
@@ -69,13 +87,9 @@ class Matcher:
         self.model = _model.eval()
         self.device = torch.device(device)
         # channels_last: oneDNN convolutions run ~25% faster on it on CPU; the state dict is unchanged
-        self.model.to(self.device, memory_format=torch.channels_last)
-        self.match_threshold = cfg.match_threshold
-        self.border_rm = cfg.border_rm
-        self.window_size = cfg.window_size
-        self.max_matches = cfg.max_matches
-        self.resize_long_side = cfg.resize_long_side
-        self.precision = "fp32"
+        # (torch's stubs leave memory_format out of Module.to's overloads; Module.to takes it)
+        self.model.to(self.device, memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self.settings = cfg.match
 
     @classmethod
     def from_pretrained(cls, name_or_path: Optional[Union[str, Path]] = None, *,
@@ -86,19 +100,20 @@ class Matcher:
         loaded = checkpoints.load_checkpoint(path, **overrides)
         model = STFMNet(loaded.config)
         checkpoints.load_into(model, loaded.state_dict, path)
-        matcher = cls(loaded.config, device=device, _model=model)
-        matcher.source = str(path)
-        return matcher
+        return cls(loaded.config, device=device, _model=model)
 
     # -- settings ------------------------------------------------------------------------------------
+    match_threshold = _Setting()
+    window_size = _Setting()
+    border_rm = _Setting()
+    max_matches = _Setting()
+    resize_long_side = _Setting()
+    precision = _Setting()
+    threads = _Setting()
+
     def __setattr__(self, name: str, value: Any) -> None:
-        if name in ("match_threshold", "border_rm", "window_size", "max_matches", "resize_long_side"):
-            settings = {k: getattr(self, k, getattr(self.config, k)) for k in
-                        ("match_threshold", "border_rm", "window_size", "resize_long_side", "max_matches")}
-            settings[name] = value
-            validate_match_settings(**settings)
-        if name == "precision" and value not in ("fp32", "bf16"):
-            raise InputError(f"precision must be 'fp32' or 'bf16', got {value!r}")
+        if name == "settings" and not isinstance(value, MatchSettings):
+            raise InputError(f"Matcher.settings takes a MatchSettings, got {type(value).__name__}")
         super().__setattr__(name, value)
 
     @property
@@ -107,7 +122,7 @@ class Matcher:
 
     def to(self, device: Union[str, torch.device]) -> "Matcher":
         self.device = torch.device(device)
-        self.model.to(self.device, memory_format=torch.channels_last)
+        self.model.to(self.device, memory_format=torch.channels_last)  # type: ignore[call-overload]  # as above
         return self
 
     # -- matching ------------------------------------------------------------------------------------
@@ -122,6 +137,9 @@ class Matcher:
             depth0, depth1 = check_depth(depth0, image0, "depth0"), check_depth(depth1, image1, "depth1")
         else:
             depth0 = depth1 = None
+        threads = resolve_threads(self.threads)
+        if torch.get_num_threads() != threads:  # process-wide: torch has no per-call setting
+            torch.set_num_threads(threads)
         p0 = prepare(image0, depth0, self.resize_long_side, self.device)
         p1 = prepare(image1, depth1, self.resize_long_side, self.device)
         mask0, mask1 = p0.mask, p1.mask

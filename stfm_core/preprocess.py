@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from .errors import InputError
+from .model.network import COARSE_SCALE
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -90,21 +91,28 @@ def check_depth(depth: Optional[np.ndarray], image: np.ndarray, name: str) -> Op
 
 
 def network_size(width: int, height: int, long_side: Optional[int]) -> tuple[int, int, int, int]:
-    """(resized W, H, padded W, H): long side scaled to `long_side`, then padded up to a multiple of 8."""
-    if long_side is not None:
+    """(resized W, H, padded W, H) for an image of `width` x `height`.
+
+    `long_side` (MatchSettings.resize_long_side) is a cap: an image whose long side exceeds it is
+    downscaled so that its long side is `long_side` (aspect kept); a smaller image, or any image
+    when `long_side` is None, keeps its own size, since upscaling adds no detail, only work. Then
+    padded bottom-right up to a multiple of 8 (the coarse grid).
+    """
+    if long_side is not None and max(width, height) > long_side:
         s = long_side / max(width, height)
         width, height = max(8, round(width * s)), max(8, round(height * s))
-    return width, height, int(math.ceil(width / 8) * 8), int(math.ceil(height / 8) * 8)
+    return (width, height, int(math.ceil(width / COARSE_SCALE) * COARSE_SCALE),
+            int(math.ceil(height / COARSE_SCALE) * COARSE_SCALE))
 
 
 def prepare(image: np.ndarray, depth: Optional[np.ndarray], long_side: Optional[int],
             device: torch.device) -> PreparedImage:
-    """Resize (area for shrinking, linear for growing), pad bottom-right to multiples of 8."""
+    """Downscale to the `long_side` cap (area interpolation; see network_size), pad bottom-right to
+    multiples of 8."""
     h, w = image.shape[:2]
     rw, rh, pw, ph = network_size(w, h, long_side)
     if (rw, rh) != (w, h):
-        interp = cv2.INTER_AREA if rw < w else cv2.INTER_LINEAR
-        image = cv2.resize(image, (rw, rh), interpolation=interp)
+        image = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA)
         if depth is not None:
             depth = cv2.resize(depth, (rw, rh), interpolation=cv2.INTER_NEAREST)
     rgb = torch.zeros((1, 3, ph, pw), dtype=torch.float32)

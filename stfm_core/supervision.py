@@ -306,6 +306,7 @@ def sample_training_matches(
     i_ids = torch.cat([pred_i_ids[keep], sup.i_ids.to(device)[pad]])
     j_ids = torch.cat([pred_j_ids[keep], sup.j_ids.to(device)[pad]])
     is_prediction = torch.cat(
-        [torch.ones(keep.numel(), dtype=torch.bool, device=device), torch.zeros(num_pad, dtype=torch.bool, device=device)]
+        [torch.ones(keep.numel(), dtype=torch.bool, device=device),
+         torch.zeros(num_pad, dtype=torch.bool, device=device)]
     )
     return TrainingMatches(b_ids=b_ids, i_ids=i_ids, j_ids=j_ids, is_prediction=is_prediction)

@@ -11,7 +11,7 @@ Topics (all stamped with the frame's time; frame ids are the camera optical fram
     /tf                                                  tf2_msgs/TFMessage world -> both optical frames
 
 Images, camera_info and poses are the rclpy messages of conversions.py serialised by rclpy (with
-the CDR padding zeroed, replay.canonical_cdr: the same scene gives the same bytes); /tf has no
+the CDR padding zeroed, bag_io.canonical_cdr: the same scene gives the same bytes); /tf has no
 rclpy wheel and is built with rosbags' typestore. Within one frame camera_info and ground
 truth are recorded LATCH_LEAD_NS before the images: played back, a node then has the camera_info
 of the first frame before its images (a subscriber handles ready callbacks in its own order, so
@@ -35,9 +35,17 @@ from sensor_msgs.msg import CameraInfo
 from stfm_core.data.sequence import StereoFrame, render_sequence
 from stfm_core.geometry import rotation_to_quaternion
 
+from .bag_io import (
+    OUTPUT_BAG_VERSION,
+    OUTPUT_TYPESTORE,
+    STORAGES,
+    ReplayError,
+    atomic_output,
+    canonical_cdr,
+    check_output_path,
+    write_errors,
+)
 from .conversions import make_header, numpy_to_image
-from .replay import (OUTPUT_BAG_VERSION, OUTPUT_TYPESTORE, STORAGES, ReplayError, atomic_output, canonical_cdr,
-                     check_output_path)
 
 START_S = 1_700_000_000  # stamp of frame 0 (a fixed date keeps bags reproducible)
 WORLD_FRAME = "world"
@@ -148,7 +156,7 @@ def render_bag(out_bag: Path, frames: int = 20, size: tuple[int, int] = (320, 24
         raise ReplayError(f"depth encoding must be one of {', '.join(DEPTH_ENCODINGS)}, got {depth_encoding!r}")
     check_output_path(out_bag, overwrite)
     sequence = render_sequence(seed, frames, size, texture_dir=texture_dir, fps=fps)
-    with atomic_output(out_bag) as staging:
+    with atomic_output(out_bag) as staging, write_errors(out_bag):
         with Writer(staging, version=OUTPUT_BAG_VERSION, storage_plugin=STORAGES[storage]) as writer:
             write_frames(writer, sequence, depth_encoding)
 

@@ -17,9 +17,8 @@
 The player is this module too: ``python -m stfm_ros.demo play BAG --topic T ... [--rate R]
 [--start-paused]``.
 
-Weights: the embedded student. While it is missing (being trained), the demo says so loudly and
-falls back to the best there is: the embedded teacher, else the newest ./runs/*/model.pt, else an
-untrained model (matches and poses are then meaningless; the plumbing is still shown).
+Weights: the embedded student, or --weights (a checkpoint, or a matcher name such as ``sift``;
+an RGB-D checkpoint runs node and replay in teacher mode).
 
 Torch runs one thread per process by default (--threads): on two shared cores more threads make
 each pair several times slower, not faster. Node and replay run with the same thread count so
@@ -35,21 +34,15 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence, TypeVar
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
-T = TypeVar("T")
-
 PLAYER_QOS_DEPTH = 100
-NODE_NAME = "matcher_node"
 REPROJECTION_OK_PX = 3.0
-MAX_DRAWN = 400
 
 
 # ------------------------------------------------------------------------------------ environment
@@ -80,64 +73,22 @@ def console_script(name: str, module: str) -> list[str]:
 
 @dataclass(frozen=True)
 class WeightsChoice:
-    """mode and weights for node and replay (weights "" = embedded); warning: why this is a fallback."""
+    """mode and weights for node and replay (weights "" = the embedded student); label: for people."""
 
     mode: str
     weights: str
     label: str
-    warning: Optional[str] = None
 
 
-def choose_weights(explicit: Optional[str], work_dir: Path, runs_dir: Path = Path("runs")) -> WeightsChoice:
-    """The embedded student, or while it is missing the best fallback (see the module docstring)."""
-    from stfm_core import Matcher
-    from stfm_core.errors import CheckpointError, MissingWeightsError
-    from stfm_core.matcher import resolve_weights
+def choose_weights(explicit: Optional[str]) -> WeightsChoice:
+    """The embedded student, or ``explicit`` (a checkpoint or a matcher name of
+    `stfm_core.matchers.load_matcher`), whose kind decides the mode. Raises CheckpointError."""
+    from stfm_core.matchers import describe, load_matcher
 
-    if explicit:
-        matcher = Matcher.from_pretrained(explicit)
-        return WeightsChoice("teacher" if matcher.is_teacher else "student", str(explicit), f"weights {explicit}")
-    try:
-        resolve_weights(None)
+    if not explicit:
         return WeightsChoice("student", "", "embedded student (RGB)")
-    except MissingWeightsError:
-        missing = "the embedded student weights are missing (stfm_core/weights/student_lite.pt is still being trained)"
-    try:
-        resolve_weights("teacher")
-        return WeightsChoice("teacher", "", "embedded teacher (RGB-D)",
-                             f"{missing}; using the embedded RGB-D teacher instead (metric poses from depth)")
-    except MissingWeightsError:
-        pass
-    work_dir.mkdir(parents=True, exist_ok=True)
-    for path in sorted(runs_dir.glob("*/model.pt"), key=lambda p: p.stat().st_mtime, reverse=True):
-        # A snapshot: a running training job rewrites its model.pt, and node and replay must
-        # load the same weights.
-        snapshot = work_dir / f"snapshot_{path.parent.name}_model.pt"
-        shutil.copyfile(path, snapshot)
-        try:
-            matcher = Matcher.from_pretrained(snapshot)
-        except CheckpointError:
-            snapshot.unlink()
-            continue
-        mode = "teacher" if matcher.is_teacher else "student"
-        return WeightsChoice(mode, str(snapshot), f"{mode} from {path} (snapshot {snapshot.name})",
-                             f"{missing}; using a snapshot of the newest local training output {path} ({mode}), "
-                             "which may be mid-training")
-    untrained = work_dir / "untrained_lite.pt"
-    import torch
-
-    torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the banner below says it louder
-        torch.save(Matcher("lite").model.state_dict(), untrained)
-    return WeightsChoice("student", str(untrained), "UNTRAINED lite student",
-                         f"{missing}, and no other weights were found; using RANDOM weights: the matches "
-                         "and poses below are meaningless, only the plumbing is shown")
-
-
-def banner(text: str) -> str:
-    rule = "!" * 100
-    return f"{rule}\n!! WARNING: {text}\n{rule}"
+    matcher = load_matcher(explicit)
+    return WeightsChoice("teacher" if matcher.is_teacher else "student", explicit, describe(explicit))
 
 
 # ----------------------------------------------------------------------------------------- player
@@ -160,7 +111,7 @@ def play(bag: Path, topics: Sequence[str], rate: float, wait_s: float, start_pau
     from rclpy.duration import Duration
     from rclpy.qos import QoSProfile
 
-    from .replay import ReplayError, open_bag, read_messages
+    from .bag_io import ReplayError, open_bag, read_messages
 
     try:
         reader = open_bag(bag)
@@ -215,74 +166,16 @@ def play(bag: Path, topics: Sequence[str], rate: float, wait_s: float, start_pau
 # --------------------------------------------------------------------------------------- recorder
 
 
-class OutputRecorder:
-    """Records the outputs of the matcher_node in ``namespace`` as CDR bytes by header stamp,
-    and its latest diagnostics."""
+def output_recorder(context: Any, namespace: str = "") -> Any:
+    """A NodePeer (stfm_ros.peer) recording the pair outputs of the matcher_node in ``namespace``:
+    ``outputs["matches"]`` and ``outputs["relative_pose"]``, CDR bytes by header stamp."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from sensor_msgs.msg import PointCloud2
 
-    def __init__(self, context: Any, namespace: str = "") -> None:
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseWithCovarianceStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile
-        from rclpy.serialization import deserialize_message
-        from sensor_msgs.msg import PointCloud2
+    from .peer import NodePeer
 
-        from .conversions import stamp_to_ns
-        from .messages import diagnostic_values
-
-        self._deserialize, self._stamp_to_ns, self._diagnostic_values = deserialize_message, stamp_to_ns, diagnostic_values
-        self._diagnostics_name = f"{namespace}/{NODE_NAME}: matching"
-        self.node = rclpy.create_node("stfm_demo_recorder", context=context)
-        self.matches: dict[int, bytes] = {}
-        self.poses: dict[int, bytes] = {}
-        self.diagnostics: Optional[dict[str, str]] = None
-        self.diagnostics_seen = 0
-        self._cond = threading.Condition()
-        qos = QoSProfile(depth=100)
-        self.node.create_subscription(PointCloud2, f"{namespace}/matches",
-                                      lambda raw: self._on_output(self.matches, PointCloud2, raw), qos, raw=True)
-        self.node.create_subscription(PoseWithCovarianceStamped, f"{namespace}/relative_pose",
-                                      lambda raw: self._on_output(self.poses, PoseWithCovarianceStamped, raw),
-                                      qos, raw=True)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos)
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spinner.start()
-
-    def _on_output(self, store: dict[int, bytes], cls: type, raw: bytes) -> None:
-        stamp = self._stamp_to_ns(self._deserialize(raw, cls).header.stamp)
-        with self._cond:
-            store[stamp] = raw
-            self._cond.notify_all()
-
-    def _on_diagnostics(self, msg: Any) -> None:
-        values = self._diagnostic_values(msg, self._diagnostics_name)
-        if values is not None:
-            with self._cond:
-                self.diagnostics = values
-                self.diagnostics_seen += 1
-                self._cond.notify_all()
-
-    def wait(self, predicate: Callable[[], Optional[T]], timeout: float) -> Optional[T]:
-        """predicate() once it is neither None nor False, or None after ``timeout`` seconds."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while (value := predicate()) is None or value is False:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return None
-                self._cond.wait(min(remaining, 0.2))
-            return value
-
-    def fresh_diagnostics(self, timeout: float = 5.0) -> Optional[dict[str, str]]:
-        seen = self.diagnostics_seen
-        return self.wait(lambda: self.diagnostics if self.diagnostics_seen >= seen + 1 else None, timeout)
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5)
-        self.node.destroy_node()
+    return NodePeer(context, namespace, {"matches": PointCloud2, "relative_pose": PoseWithCovarianceStamped},
+                    node_name="stfm_demo_recorder", qos_depth=100)
 
 
 # -------------------------------------------------------------------------------------- processes
@@ -342,10 +235,11 @@ def outcomes(matches: dict[int, bytes], poses: dict[int, bytes], gt: Any) -> lis
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import PointCloud2
 
+    from stfm_core.evaluation.trajectory import pose_error_deg
     from stfm_core.geometry import make_se3, se3_inverse
 
     from .conversions import msg_to_pose
-    from .replay import ground_truth_T_0to1, pose_error_deg
+    from .ground_truth import ground_truth_T_0to1
 
     result = []
     for stamp, raw in sorted(matches.items()):
@@ -362,8 +256,8 @@ def outcomes(matches: dict[int, bytes], poses: dict[int, bytes], gt: Any) -> lis
 
 def read_outputs(bag: Path, namespace: str = "") -> tuple[dict[int, bytes], dict[int, bytes]]:
     """CDR bytes of matches and relative_pose in an output bag, by header stamp."""
+    from .bag_io import open_bag, read_messages
     from .conversions import stamp_to_ns
-    from .replay import open_bag, read_messages
 
     stores: dict[str, dict[int, bytes]] = {f"{namespace}/matches": {}, f"{namespace}/relative_pose": {}}
     reader = open_bag(bag)
@@ -402,9 +296,8 @@ def compare_outputs(node: tuple[dict[int, bytes], dict[int, bytes]],
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import PointCloud2
 
+    from .bag_io import canonical_cdr
     from .conversions import msg_to_pose, pointcloud2_to_structured
-
-    from .replay import canonical_cdr
 
     node_matches = {s: canonical_cdr(raw, "sensor_msgs/msg/PointCloud2") for s, raw in node[0].items()}
     node_poses = {s: canonical_cdr(raw, "geometry_msgs/msg/PoseWithCovarianceStamped") for s, raw in node[1].items()}
@@ -450,9 +343,10 @@ class PairView:
 
 
 def read_pair_view(bag: Path, stamp_ns: int, gt: Any) -> Optional[PairView]:
+    from .bag_io import open_bag, read_messages
     from .bag_render import SAMPLE
     from .conversions import camera_info_to_K, depth_to_metres, image_to_matcher_input, stamp_to_ns
-    from .replay import ground_truth_T_0to1, open_bag, read_messages
+    from .ground_truth import ground_truth_T_0to1
 
     wanted = {SAMPLE.image[0]: "image0", SAMPLE.image[1]: "image1", SAMPLE.depth[0]: "depth0",
               SAMPLE.camera_info[0]: "K0", SAMPLE.camera_info[1]: "K1"}
@@ -489,29 +383,17 @@ def reprojection_errors(view: PairView, matches: np.ndarray) -> np.ndarray:
 
 
 def draw_matches(path: Path, view: PairView, matches: np.ndarray, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The pair with its matches: green within REPROJECTION_OK_PX of the ground truth, red farther,
+    grey where depth0 is invalid (no ground truth)."""
+    from stfm_core.evaluation.plots import draw_matches as draw
 
     errors = reprojection_errors(view, matches)
-    canvas = np.concatenate([view.image0, view.image1], axis=1)
-    width = view.image0.shape[1]
-    fig, ax = plt.subplots(figsize=(12, 4.8))
-    ax.imshow(canvas, cmap="gray" if canvas.ndim == 2 else None)
-    shown = matches[:MAX_DRAWN]
-    for m, e in zip(shown, errors[:MAX_DRAWN]):
-        colour = "0.6" if not np.isfinite(e) else ("lime" if e < REPROJECTION_OK_PX else "red")
-        ax.plot([m["x0"], m["x1"] + width], [m["y0"], m["y1"]], color=colour, linewidth=0.6, alpha=0.8)
-    valid = np.isfinite(errors)
-    correct = int(np.sum(errors[valid] < REPROJECTION_OK_PX))
-    ax.set_title(f"{title}\n{len(matches)} matches ({min(len(matches), MAX_DRAWN)} strongest drawn); "
-                 f"{correct} of {int(valid.sum())} with valid depth within {REPROJECTION_OK_PX:g} px of the "
-                 "ground truth (green), red: farther, grey: no depth", fontsize=9)
-    ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    colors = np.where(~np.isfinite(errors[:, None]), (153, 153, 153),
+                      np.where(errors[:, None] < REPROJECTION_OK_PX, (0, 255, 0), (255, 0, 0)))
+    draw(view.image0, view.image1, np.stack([matches["x0"], matches["y0"]], axis=1),
+         np.stack([matches["x1"], matches["y1"]], axis=1), errors, REPROJECTION_OK_PX,
+         f"{title}; green: within {REPROJECTION_OK_PX:g} px of the ground truth, red: farther, grey: no depth",
+         path, error_name="reprojection error (px)", colors=colors)
 
 
 def draw_pairs(path: Path, frame_period_s: float, first_ns: int, live: list[PairOutcome],
@@ -520,7 +402,6 @@ def draw_pairs(path: Path, frame_period_s: float, first_ns: int, live: list[Pair
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     from matplotlib.ticker import MaxNLocator
 
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -552,8 +433,13 @@ def print_outcomes(outcomes_: list[PairOutcome], first_ns: int, frame_period_s: 
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    from stfm_core.evaluation.trajectory import PoseAccuracy
+
+    from .bag_io import Topics
     from .bag_render import SAMPLE, START_S, render_bag
-    from .replay import PoseAccuracy, Topics, read_ground_truth
+    from .ground_truth import read_ground_truth
+    from .node_base import NODE_NAME
+    from .peer import PeerTimeout
     from .replay import main as replay_main
 
     started = time.monotonic()
@@ -566,10 +452,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
 
-    weights = choose_weights(args.weights, out)
+    weights = choose_weights(args.weights)
     print(f"stfm demo: model {weights.label}; ROS_DOMAIN_ID={args.domain_id}, discovery on localhost only")
-    if weights.warning:
-        print(banner(weights.warning), flush=True)
     teacher = weights.mode == "teacher"
 
     bag = out / "sample_bag"
@@ -585,7 +469,7 @@ def run_demo(args: argparse.Namespace) -> int:
     gt = read_ground_truth(bag, topics, tolerance_ns=1_000_000)
     # rcl cannot parse an empty override ("weights:="): the embedded weights are the node's default anyway
     weights_param = ["-p", f"weights:={weights.weights}"] if weights.weights else []
-    params = ["-p", f"mode:={weights.mode}", *weights_param, "-p", "qos:=reliable",
+    params = ["-p", f"mode:={weights.mode}", *weights_param, "-p", "qos:=reliable", "-p", f"threads:={args.threads}",
               *(a for name, value in args.param for a in ("-p", f"{name}:={value}"))]
     remaps = [arg for role, topic in inputs.items() for arg in ("-r", f"{role}:={topic}")]
 
@@ -595,7 +479,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
     context = Context()
     rclpy.init(context=context)
-    recorder = OutputRecorder(context)
+    recorder = output_recorder(context)
     node = player = None
     try:
         # qos reliable: the player offers reliable like `ros2 bag play`; no pair lost in transport
@@ -603,10 +487,12 @@ def run_demo(args: argparse.Namespace) -> int:
                             + ["--ros-args", *params, *remaps], logs / "node.log", child_env)
         # Started paused, together with the node: it starts once the node spins with its model
         # loaded (the first /diagnostics), so that no pair waits in DDS queues during the load.
+        topic_args = [a for t in inputs.values() for a in ("--topic", t)]
         player = ChildProcess("player", [sys.executable, "-m", "stfm_ros.demo", "play", str(bag), "--start-paused",
-                                         "--rate", str(args.rate), *(a for t in inputs.values() for a in ("--topic", t))],
-                              logs / "player.log", child_env)
-        if recorder.wait(lambda: recorder.diagnostics, timeout=args.timeout) is None:
+                                         "--rate", str(args.rate), *topic_args], logs / "player.log", child_env)
+        try:
+            recorder.wait(lambda: recorder.diagnostics, "the node's first /diagnostics", args.timeout)
+        except PeerTimeout:
             print(f"demo: {NODE_NAME} did not come up within {args.timeout:.0f} s; its log:\n{node.log_tail()}")
             return 1
         if recorder.diagnostics.get("model", "").startswith("none"):
@@ -619,12 +505,18 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"demo: the player failed; its log:\n{player.log_tail()}")
             return 1
         last_ns = first_ns + int(round((args.frames - 1) * period_s * 1e9))
-        if recorder.wait(lambda: last_ns in recorder.matches, timeout=args.timeout) is None:
+        matches, poses = recorder.outputs["matches"], recorder.outputs["relative_pose"]
+        try:
+            recorder.wait(lambda: last_ns in matches, "the matches of the last pair", args.timeout)
+        except PeerTimeout:
             print(f"demo: no matches for the last pair within {args.timeout:.0f} s; node log:\n{node.log_tail()}")
             return 1
         live_s = time.monotonic() - player_started
-        diagnostics = recorder.fresh_diagnostics() or recorder.diagnostics or {}
-        node_outputs = (dict(recorder.matches), dict(recorder.poses))
+        try:
+            diagnostics = recorder.fresh_diagnostics(timeout=5.0)
+        except PeerTimeout:
+            diagnostics = recorder.diagnostics or {}
+        node_outputs = (dict(matches), dict(poses))
     finally:
         for process in (player, node):
             if process is not None:
@@ -644,7 +536,7 @@ def run_demo(args: argparse.Namespace) -> int:
     print("[3/4] offline: the same bag through stfm-replay (no DDS)", flush=True)
     replayed_bag = out / "replayed_bag"
     replay_argv = [
-        str(bag), str(replayed_bag), "--overwrite", "--quiet", "--mode", weights.mode,
+        str(bag), str(replayed_bag), "--overwrite", "--quiet", "--mode", weights.mode, "--threads", str(args.threads),
         *(["--weights", weights.weights] if weights.weights else []),
         *(a for name, value in args.param for a in ("-p", f"{name}={value}")),
         *(a for role, topic in inputs.items() for a in (f"--{role.replace('_', '-')}", topic)),
@@ -688,8 +580,6 @@ def run_demo(args: argparse.Namespace) -> int:
     draw_pairs(out / "pairs.png", period_s, first_ns, live, offline)
     pictures.append(out / "pairs.png")
     print(f"wrote {', '.join(map(str, pictures))}; logs in {logs}; total {time.monotonic() - started:.0f} s")
-    if weights.warning:
-        print(banner(weights.warning))
     return 0 if agreement.agree else 1
 
 
@@ -724,12 +614,13 @@ def main(argv: Optional[list[str]] = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     parser.add_argument("--frames", type=int, default=20, help="stereo frames in the sample bag (default 20)")
-    parser.add_argument("--size", type=_size, default=(320, 240), metavar="WxH", help="image size (default 320x240)")
+    parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
+                        help="image size (default 640x480: matched at its own size, the default resize_long_side)")
     parser.add_argument("--fps", type=float, default=2.0,
                         help="frame rate of the sample bag (default 2: a CPU keeps up; faster input is dropped)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: recorded rate)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the sample bag")
-    parser.add_argument("--weights", help="a checkpoint instead of the embedded student")
+    parser.add_argument("--weights", help="a checkpoint or matcher name (e.g. sift) instead of the embedded student")
     parser.add_argument("-p", "--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                         help="a matcher parameter for both node and replay (e.g. match_threshold=0.3)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of node and replay (default 1)")

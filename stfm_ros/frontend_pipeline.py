@@ -1,6 +1,6 @@
 """The front-end pipeline shared by the node's frontend mode and the bag replay.
 
-    image (+ depth, by ApproximateTimeSync) + the latest camera_info -> FrameMessages
+    image (+ depth) + camera_info of its stamp (pairing.FrameAssembler) -> FrameMessages
         -> decode -> stfm_core.frontend.FrontEnd.process -> FrameRecord
 
 No rclpy and no node state: inputs are duck-typed messages (rclpy or rosbags), outputs are plain
@@ -8,7 +8,12 @@ dataclasses; ``messages.py`` turns a FrameRecord into the ``tracks``, ``odometry
 ``keyframe_pose`` messages.
 
 Time: a frame whose stamp is not after the previous frame's (a bag played again, a simulator
-restarted) starts the front end over (``FrameRecord.reset``) instead of being refused forever.
+restarted) starts the front end over (``FrameRecord.reset``) instead of being refused forever. A
+frame stamped 0 (an unset header) is refused (``zero_stamp``): it cannot be ordered.
+
+Camera: camera_info becomes a `stfm_core.camera.CameraModel` (distortion honoured, P for rectified
+streams, size checked against the image as in the pair pipeline); tracks keep raw pixels (u, v)
+and undistorted normalised coordinates (x, y).
 """
 
 from __future__ import annotations
@@ -21,15 +26,12 @@ import numpy as np
 
 from stfm_core.errors import InputError
 from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, TrackingStatus
-from stfm_core.frontend.types import MatchLike
+from stfm_core.matcher import MatchResult
+from stfm_core.matchers import PairMatcher
 
-from .conversions import camera_info_to_K, image_to_matcher_input, stamp_to_ns
-from .pipeline import AnyMatcher, PipelineSettings, Problem, decode_depth, decode_message
+from .conversions import image_to_matcher_input, stamp_to_ns
+from .pipeline import PipelineSettings, Problem, decode_camera, decode_depth, decode_message
 from .problems import InputProblem, ProblemKind
-from .sync import ApproximateTimeSync, UnmatchedCallback
-
-FRAME_STREAMS = ("image",)
-FRAME_STREAMS_WITH_DEPTH = ("image", "depth")
 
 
 @dataclass
@@ -39,31 +41,6 @@ class FrameMessages:
     image: Any
     camera_info: Optional[Any] = None
     depth: Optional[Any] = None
-
-
-class FrameAssembler:
-    """Frames of one camera as the node and the replay form them: ``image`` (+ ``depth`` within
-    the sync slop, when ``use_depth``) with the latest ``camera_info`` at that moment."""
-
-    def __init__(self, use_depth: bool, slop_s: float, queue_size: int,
-                 on_unmatched: Optional[UnmatchedCallback] = None) -> None:
-        self.streams = FRAME_STREAMS_WITH_DEPTH if use_depth else FRAME_STREAMS
-        self.sync = ApproximateTimeSync(len(self.streams), slop_s, queue_size, on_unmatched)
-        self.camera_info: Optional[Any] = None
-
-    def add(self, role: str, msg: Any) -> Optional[FrameMessages]:
-        """role: ``camera_info`` (kept) or one of ``streams``; returns a frame once one is complete."""
-        if role == "camera_info":
-            self.camera_info = msg
-            return None
-        synced = self.sync.add(self.streams.index(role), stamp_to_ns(msg.header.stamp), msg)
-        if synced is None:
-            return None
-        return FrameMessages(image=synced[0], camera_info=self.camera_info,
-                             depth=synced[1] if len(synced) > 1 else None)
-
-    def unmatched(self) -> dict[str, int]:
-        return dict(zip(self.streams, self.sync.stats.unmatched))
 
 
 @dataclass(frozen=True)
@@ -127,12 +104,12 @@ class _TimedMatcher:
     """Forwards ``match`` to ``inner`` and adds up the seconds it took (the front end may match a
     frame twice: against its keyframe, then against the last lost frame)."""
 
-    def __init__(self, inner: AnyMatcher) -> None:
+    def __init__(self, inner: PairMatcher) -> None:
         self.inner = inner
         self.seconds = 0.0
 
     def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
-              depth1: Optional[np.ndarray] = None) -> MatchLike:
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
         start = time.perf_counter()
         try:
             return self.inner.match(image0, image1, depth0, depth1)
@@ -149,7 +126,7 @@ class FrontEndPipeline:
     thresholds without locks and without losing the tracks. Not for concurrent ``process`` calls.
     """
 
-    def __init__(self, matcher: AnyMatcher, config: FrontEndConfig = FrontEndConfig(),
+    def __init__(self, matcher: PairMatcher, config: FrontEndConfig = FrontEndConfig(),
                  match_settings: PipelineSettings = PipelineSettings()) -> None:
         self.matcher = matcher
         self.config = config
@@ -158,6 +135,7 @@ class FrontEndPipeline:
         self._timed = _TimedMatcher(matcher)
         self._frontend = FrontEnd(self._timed, config)
         self._last_stamp_ns: Optional[int] = None
+        self._said: set[str] = set()  # CAMERA_INFO_SCALED notices already reported
 
     def process(self, inputs: FrameMessages) -> FrameRecord:
         """Track one frame. Raises InputProblem when it cannot be used (the tracking state is then
@@ -166,11 +144,22 @@ class FrontEndPipeline:
         image = decode_message(image_to_matcher_input, inputs.image, "image")
         problems: list[Problem] = []
         depth = None if inputs.depth is None else decode_depth(inputs.depth, image, "depth", problems)
-        K = camera_info_to_K(inputs.camera_info)
-        if K is None:
+        camera, camera_problem = decode_camera(inputs.camera_info, image, "camera_info", problems)
+        if camera_problem is not None:
+            raise InputProblem(camera_problem.kind, camera_problem.message.replace("no pose", "frame skipped", 1))
+        if camera is None:
             raise InputProblem(ProblemKind.CAMERA_INFO_MISSING, "frame skipped: the front end needs K, and "
                                "camera_info is missing or has no usable K (all zero?)")
+        # A scaled camera_info is said once per size change, not on every frame.
+        problems = [p for p in problems if p.kind is not ProblemKind.CAMERA_INFO_SCALED or p.message not in self._said]
+        self._said.update(p.message for p in problems if p.kind is ProblemKind.CAMERA_INFO_SCALED)
         stamp_ns = stamp_to_ns(inputs.image.header.stamp)
+        if stamp_ns == 0:
+            # An unset header stamp (a driver without a clock): frames cannot be ordered, and
+            # every frame would look like time going back and reset the tracks.
+            raise InputProblem(ProblemKind.ZERO_STAMP, "frame skipped: the image's header.stamp is 0; the front "
+                               "end orders frames by stamp (set the stamp in the driver, or play bags with "
+                               "their recorded times)")
         decoded = time.perf_counter()
 
         matcher = self.matcher
@@ -183,7 +172,7 @@ class FrontEndPipeline:
             self._last_stamp_ns = None
             self.state = replace(self.state, resets=self.state.resets + 1)
         try:
-            result = self._frontend.process(image, stamp_ns * 1e-9, K, depth)
+            result = self._frontend.process(image, stamp_ns * 1e-9, camera, depth)
         except InputError as exc:
             raise InputProblem(ProblemKind.MATCHER_ERROR, f"the front end rejected the frame: {exc}") from exc
         tracked = time.perf_counter()

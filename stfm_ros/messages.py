@@ -6,55 +6,78 @@ No node state: the node and the bag replay (which serialises these with
 
 Topic contract, student / teacher mode:
     matches (sensor_msgs/PointCloud2): one point per match, float32 fields x0 y0 x1 y1 confidence
-        (+ depth0 in metres in teacher mode), pixels of the images as received, strongest first;
-        header = image0's stamp and frame.
+        (+ depth0 in metres in teacher mode), raw pixels of the images as received (distorted, if
+        the camera is; the pose is estimated from them undistorted with camera_info, see
+        stfm_core.camera), strongest first; header = image0's stamp and frame.
     relative_pose (geometry_msgs/PoseWithCovarianceStamped): pose of camera 1 in camera 0's frame
-        (inverse of T_0to1), header = image0's stamp and frame. Student: the translation is a unit
-        vector and its covariance block is UNKNOWN_SCALE_VARIANCE; teacher: metres.
+        (inverse of T_0to1), header = image0's stamp and frame; covariance from the inlier residuals
+        (stfm_core.pose). Student: the translation is a unit vector; its covariance block is the
+        direction's uncertainty across it plus UNOBSERVED_VARIANCE along it (magnitude unknown,
+        test with stfm_core.pose.magnitude_unknown); teacher: metres.
 
 Frontend mode (one message of each per tracked frame, LOST frames included; header stamp = the
 image's):
     tracks (sensor_msgs/PointCloud2): one point per track seen in the frame, fields ``id`` uint32
-        (persistent track id; it would wrap after 2^32 ids), ``u v`` float32 pixels, ``x y``
-        float32 normalised coordinates (K^-1 [u v 1], undistorted image), ``confidence`` float32;
+        (persistent track id; it would wrap after 2^32 ids), ``u v`` float32 raw pixels, ``x y``
+        float32 undistorted normalised coordinates (x, y at z = 1), ``confidence`` float32;
         header frame = the camera frame. Empty while LOST.
-    odometry (nav_msgs/Odometry): pose T_world_camera, frame_id = odom_frame (the first frame's
-        camera, optical axes), child_frame_id = the camera frame; pose covariance about the parent's
-        axes (ROS convention; UNOBSERVED_VARIANCE where unknown, e.g. while LOST); the twist is not
-        estimated: zero with UNOBSERVED_VARIANCE.
+    odometry (nav_msgs/Odometry): pose of child_frame_id (base_frame, or the camera frame without
+        one) in odom_frame (REP 103 axes: the first frame's base; see frames.py), the same
+        transform as /tf; pose covariance about the parent's axes (ROS convention;
+        UNOBSERVED_VARIANCE where unknown, e.g. while LOST; scale-free segments add
+        UNOBSERVED_VARIANCE along the position: stfm_core.pose.magnitude_unknown says True); the
+        twist is not estimated: zero with UNOBSERVED_VARIANCE.
     keyframe_pose (geometry_msgs/PoseWithCovarianceStamped): the pose of the camera relative to
         the keyframe it was tracked against, covariance about the keyframe's axes; header frame =
-        the camera frame. Metres when metric, else the segment's scale-free unit.
+        keyframe_frame (the keyframe camera's optical frame, on /tf as odom_frame -> keyframe_frame).
+        Metres when metric, else the segment's scale-free unit (and UNOBSERVED_VARIANCE along the
+        translation, as odometry).
 """
 
 from __future__ import annotations
 
-from typing import Optional, Union
+from typing import Optional
 
-import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Image, PointCloud2
 
-from stfm_core.frontend import UNOBSERVED_VARIANCE, Tracks, TrackingStatus, covariance_in_parent_axes
+from stfm_core.drawing import match_canvas
+from stfm_core.frontend import UNOBSERVED_VARIANCE, TrackingStatus, Tracks, published_covariance
 
-from .conversions import make_header, numpy_to_image, pose_to_msg, structured_to_pointcloud2
+from .conversions import make_header, match_dtype, numpy_to_image, pose_to_msg, structured_to_pointcloud2
+from .frames import OdomFrames
 from .frontend_pipeline import FrameRecord, TrackingState
 from .monitor import STAGES, MonitorSnapshot
-from .pipeline import MatchedPair, PairResult
+from .pipeline import PairMatches, PairResult
 from .problems import ProblemKind
 
 # Problems that describe the input but leave the output complete; they do not raise the level.
-NOTICE_KINDS = frozenset({ProblemKind.IMAGE_SIZE_MISMATCH, ProblemKind.DEPTH_NONFINITE, ProblemKind.DROPPED})
+NOTICE_KINDS = frozenset({ProblemKind.IMAGE_SIZE_MISMATCH, ProblemKind.DEPTH_NONFINITE, ProblemKind.DROPPED,
+                          ProblemKind.CAMERA_INFO_UNMATCHED, ProblemKind.CAMERA_INFO_SCALED})
 MAX_DRAWN_MATCHES = 300
+INLIER_COLOR, OUTLIER_COLOR, NO_POSE_COLOR = (0, 220, 0), (230, 0, 0), (255, 220, 0)  # RGB
 TRACK_DTYPE = np.dtype([("id", np.uint32), ("u", np.float32), ("v", np.float32), ("x", np.float32),
                         ("y", np.float32), ("confidence", np.float32)])
 
 
-def matches_msg(matched: Union[MatchedPair, PairResult]) -> PointCloud2:
-    return structured_to_pointcloud2(matched.matches, make_header(matched.stamp_ns, matched.frame_id))
+def match_points(matches: PairMatches) -> np.ndarray:
+    """(N,) structured array of match_dtype, the layout of the matches topic: float32 x0 y0 x1 y1
+    confidence (+ depth0 in teacher mode), one row per match, strongest first."""
+    points = np.empty(matches.num_matches, dtype=match_dtype(with_depth=matches.depth0 is not None))
+    points["x0"], points["y0"] = matches.keypoints0[:, 0], matches.keypoints0[:, 1]
+    points["x1"], points["y1"] = matches.keypoints1[:, 0], matches.keypoints1[:, 1]
+    points["confidence"] = matches.confidence
+    if matches.depth0 is not None:
+        points["depth0"] = matches.depth0
+    return points
+
+
+def matches_msg(matches: PairMatches) -> PointCloud2:
+    """The matches of a pair (a PairResult too) as the matches topic's PointCloud2."""
+    return structured_to_pointcloud2(match_points(matches), make_header(matches.stamp_ns, matches.frame_id))
 
 
 def relative_pose_msg(result: PairResult) -> Optional[PoseWithCovarianceStamped]:
@@ -68,23 +91,14 @@ def relative_pose_msg(result: PairResult) -> Optional[PoseWithCovarianceStamped]
 def debug_image_msg(result: PairResult) -> Image:
     """image0 | image1 side by side (rgb8) with the strongest matches drawn: green = pose inlier,
     red = outlier, yellow = no pose estimated."""
-    image0, image1 = (_as_rgb(im) for im in (result.decoded.image0, result.decoded.image1))
-    height = max(image0.shape[0], image1.shape[0])
-    canvas = np.zeros((height, image0.shape[1] + image1.shape[1], 3), np.uint8)
-    canvas[: image0.shape[0], : image0.shape[1]] = image0
-    canvas[: image1.shape[0], image0.shape[1]:] = image1
-    m = result.matches[:MAX_DRAWN_MATCHES]
-    inliers = None if result.inliers is None else result.inliers[:MAX_DRAWN_MATCHES]
-    for i in range(len(m)):
-        colour = (255, 220, 0) if inliers is None else ((0, 220, 0) if inliers[i] else (230, 0, 0))
-        p0 = (int(round(m["x0"][i])), int(round(m["y0"][i])))
-        p1 = (int(round(m["x1"][i])) + image0.shape[1], int(round(m["y1"][i])))
-        cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+    shown = min(result.num_matches, MAX_DRAWN_MATCHES)
+    if result.inliers is None:
+        colors = np.tile(np.array(NO_POSE_COLOR, np.uint8), (shown, 1))
+    else:
+        colors = np.where(result.inliers[:shown, None], INLIER_COLOR, OUTLIER_COLOR).astype(np.uint8)
+    canvas = match_canvas(result.decoded.image0, result.decoded.image1, result.keypoints0[:shown],
+                          result.keypoints1[:shown], colors)
     return numpy_to_image(canvas, "rgb8", result.stamp_ns, result.frame_id)
-
-
-def _as_rgb(image: np.ndarray) -> np.ndarray:
-    return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
 
 
 def track_points(tracks: Tracks) -> np.ndarray:
@@ -101,23 +115,23 @@ def tracks_msg(record: FrameRecord) -> PointCloud2:
     return structured_to_pointcloud2(track_points(record.result.tracks), make_header(record.stamp_ns, record.frame_id))
 
 
-def odometry_msg(record: FrameRecord, odom_frame: str) -> Odometry:
-    """The frame's accumulated pose in ``odom_frame`` (see the module docstring)."""
+def odometry_msg(record: FrameRecord, frames: OdomFrames) -> Odometry:
+    """The frame's accumulated pose in ``frames.odom_frame`` (see the module docstring)."""
     result = record.result
-    T = result.T_world_camera
-    pose = pose_to_msg(T[:3, :3], T[:3, 3], covariance_in_parent_axes(T, result.world_covariance),
-                       record.stamp_ns, odom_frame)
-    msg = Odometry(header=pose.header, child_frame_id=record.frame_id, pose=pose.pose)
+    T, covariance = frames.odom_pose(result.T_world_camera, result.world_covariance)
+    pose = pose_to_msg(T[:3, :3], T[:3, 3], published_covariance(T, covariance, result.metric_scale),
+                       record.stamp_ns, frames.odom_frame)
+    msg = Odometry(header=pose.header, child_frame_id=frames.child_frame(record.frame_id), pose=pose.pose)
     msg.twist.covariance = np.diag(np.full(6, UNOBSERVED_VARIANCE)).reshape(36)
     return msg
 
 
-def keyframe_pose_msg(record: FrameRecord) -> PoseWithCovarianceStamped:
-    """The frame's pose relative to its keyframe (see the module docstring)."""
+def keyframe_pose_msg(record: FrameRecord, frames: OdomFrames) -> PoseWithCovarianceStamped:
+    """The frame's pose relative to its keyframe, in ``frames.keyframe_frame`` (see the module docstring)."""
     result = record.result
     T = result.T_keyframe_camera
-    return pose_to_msg(T[:3, :3], T[:3, 3], covariance_in_parent_axes(T, result.covariance),
-                       record.stamp_ns, record.frame_id)
+    return pose_to_msg(T[:3, :3], T[:3, 3], published_covariance(T, result.covariance, result.metric_scale),
+                       record.stamp_ns, frames.keyframe_frame)
 
 
 def diagnostics_msg(snapshot: MonitorSnapshot, name: str, stamp_ns: int,
@@ -187,6 +201,12 @@ def _tracking_values(tracking: TrackingState) -> list[tuple[str, str]]:
         *((f"frames_{status.name.lower()}_total", str(tracking.count(status))) for status in TrackingStatus),
         ("resets_total", str(tracking.resets)),
     ]
+
+
+def diagnostics_name(node: str) -> str:
+    """The name of the DiagnosticStatus a matcher node publishes on /diagnostics, from the node's
+    fully qualified name: ``/robot/matcher_node`` -> ``/robot/matcher_node: matching``."""
+    return f"{node}: matching"
 
 
 def diagnostic_values(array: DiagnosticArray, name: str) -> Optional[dict[str, str]]:

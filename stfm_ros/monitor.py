@@ -15,7 +15,6 @@ import numpy as np
 
 from .problems import ProblemKind, ProblemLog
 
-
 STAGES = ("wait", "decode", "model", "pose", "publish")
 
 

@@ -1,8 +1,13 @@
 """The node's parameters: one table of specs, their descriptors, validation and the settings they make.
 
 Kept apart from the node so that the table is the single place a parameter is defined: the node
-declares from it, config/matcher.yaml mirrors it (a test checks), ``--help`` prints it, and the
+declares from it, config/matcher.yaml is written from it (``python -m stfm_ros.parameters >
+config/matcher.yaml``; a test checks the file is what this prints), ``--help`` prints it, and the
 bag replay checks a params file or ``-p NAME=VALUE`` with the same `ParamSpec.check` as the node.
+
+The matcher's live settings (match_threshold ... threads) are not defined here: their entries are
+made from `stfm_core.settings.MatchSettings` (name, default, range and description), with 0
+standing for None where a setting may be None (a ROS parameter cannot).
 
 The ``frontend_*`` parameters are the fields of `stfm_core.frontend.FrontEndConfig` (``mode:
 frontend``); they apply from the next frame on when changed at run time.
@@ -13,17 +18,22 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Any, Mapping, Optional, Union
 
+import yaml
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-from stfm_core.config import validate_match_settings
 from stfm_core.errors import InputError
 from stfm_core.frontend import FrontEndConfig
+from stfm_core.matchers import CLASSICAL, PEERS
+from stfm_core.settings import DEFAULTS, KINDS, SETTINGS, MatchSettings
 
+from .frames import DEFAULT_EXTRINSIC, OdomFrames, extrinsic_matrix
 from .pipeline import PipelineSettings
+from .qos import QOS_CHOICES
 
 Value = Union[bool, int, float, str]
 MODES = ("student", "teacher", "frontend")
-SIFT_WEIGHTS = "sift"  # the `weights` value that selects OpenCV SIFT (stfm_core.frontend.SiftMatcher)
+# `weights` values that select a matcher of RGB images only: OpenCV SIFT / ORB, the learned peers
+RGB_MATCHER_NAMES = (*CLASSICAL, *PEERS)
 FRONTEND_PREFIX = "frontend_"
 
 
@@ -41,7 +51,11 @@ class ParamSpec:
     read_only: bool = False
 
     def descriptor(self) -> ParameterDescriptor:
-        d = ParameterDescriptor(name=self.name, description=self.description, read_only=self.read_only)
+        # A float parameter is dynamically typed so that `-p match_threshold:=1` (an integer to
+        # ROS) is accepted, as the replay accepts it; the node's `check` then takes it as 1.0
+        # and applies the range, which ROS applies to floats only.
+        d = ParameterDescriptor(name=self.name, description=self.description, read_only=self.read_only,
+                                dynamic_typing=isinstance(self.default, float))
         if self.int_range is not None:
             lo, hi, step = self.int_range
             d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=step)]
@@ -57,7 +71,8 @@ class ParamSpec:
 
         What ROS checks from the descriptor for the live node, for values that did not come
         through ROS (a params file or ``-p NAME=VALUE`` read by the replay). A string given for a
-        number or bool is parsed (``"0.3"``, ``"5"``, ``"true"``); an int is accepted for a float.
+        number or bool is parsed (``"0.3"``, ``"5"``, ``"true"``); an int is accepted for a float,
+        as the node accepts one (its float parameters are declared with ``dynamic_typing``).
         """
         kind = type(self.default)
         if isinstance(value, str) and kind is not str:
@@ -82,6 +97,34 @@ class ParamSpec:
             raise InputError(f"{self.name} must be one of {', '.join(self.choices)}, got {value!r}")
         return value
 
+
+def match_setting_spec(name: str) -> ParamSpec:
+    """The parameter of match setting ``name``: its default, range and description from
+    stfm_core.settings (None written as 0). ``threads`` is read-only: the node gives a count > 0
+    to OpenCV once, at start (the Matcher applies it, auto included, to torch on each pair)."""
+    setting, kind, default = SETTINGS[name], KINDS[name], getattr(DEFAULTS, name)
+    description = setting.doc + (f" ({setting.none_as} = {setting.none_doc})" if setting.optional else "")
+    value = setting.none_as if default is None else default
+    read_only = name == "threads"
+    if kind is str:
+        return ParamSpec(name, value, description, choices=setting.choices, read_only=read_only)
+    assert setting.low is not None and setting.high is not None
+    if kind is float:
+        return ParamSpec(name, value, description, float_range=(setting.low, setting.high), read_only=read_only)
+    # An optional int's range starts at none_as; values between it and `low` fail MatchSettings' check.
+    low = setting.none_as if setting.optional else int(setting.low)
+    return ParamSpec(name, value, description, int_range=(low, int(setting.high), setting.step),
+                     read_only=read_only)
+
+
+def match_settings(values: Mapping[str, Any]) -> MatchSettings:
+    """The match settings in checked parameter values (0 back to None where it stands for None)."""
+    settings: dict[str, Any] = {name: None if SETTINGS[name].optional and values[name] == SETTINGS[name].none_as
+                                else values[name] for name in SETTINGS}
+    return MatchSettings(**settings)
+
+
+MATCH_PARAMETERS: tuple[ParamSpec, ...] = tuple(match_setting_spec(name) for name in SETTINGS)
 
 _FRONTEND = FrontEndConfig()
 FRONTEND_PARAMETERS: tuple[ParamSpec, ...] = (
@@ -116,22 +159,30 @@ FRONTEND_PARAMETERS: tuple[ParamSpec, ...] = (
               float_range=(0.0, 90.0)),
 )
 
+# The front end's output frames (stfm_ros.frames.OdomFrames); prefixed stfm_ so as not to clash
+# with a robot's own odom.
+FRAME_PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("odom_frame", "stfm_odom", "frontend: frame_id of odometry and parent on /tf: the first frame's "
+              "base, REP 103 axes (x forward, y left, z up)"),
+    ParamSpec("base_frame", "", "frontend: the frame whose pose odometry and /tf give (camera_extrinsic "
+              "places the camera in it); empty = the camera itself (the images' frame_id, optical axes)"),
+    ParamSpec("camera_extrinsic", " ".join(f"{v:g}" for v in DEFAULT_EXTRINSIC), "frontend, with base_frame: "
+              "T_base_camera, the camera's optical frame in base_frame, as 'x y z qx qy qz qw' (m, unit "
+              "quaternion); the default is a camera at base_frame's origin looking along its x axis"),
+    ParamSpec("keyframe_frame", "stfm_keyframe", "frontend: frame_id of keyframe_pose, the optical frame of "
+              "the camera at the current keyframe (child of odom_frame on /tf)"),
+)
+
 PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("mode", "student", "student: RGB model, pose by essential matrix (unit translation); "
               "teacher: RGB-D model, also subscribes depth0/depth1, metric pose by PnP; "
               "frontend: one camera (image, camera_info, depth if frontend_depth), publishes tracks, "
               "odometry and keyframe_pose", choices=MODES, read_only=True),
-    ParamSpec("weights", "", "checkpoint path; empty = the embedded weights for `mode`; `sift` = OpenCV SIFT "
-              "(student and frontend modes; the match_threshold..resize_long_side settings do not apply). "
+    ParamSpec("weights", "", "checkpoint path; empty = the embedded weights for `mode`; or a matcher name of "
+              f"stfm_core.matchers: {', '.join(RGB_MATCHER_NAMES)} (student and frontend modes; the "
+              "match_threshold..precision settings apply to the stfm models only). "
               "A change reloads the model in the background; the old one keeps matching until then"),
-    ParamSpec("match_threshold", 0.2, "coarse confidence threshold theta_c: higher = fewer, surer matches",
-              float_range=(0.0, 1.0)),
-    ParamSpec("window_size", 5, "fine window w in coarse-grid pixels (odd)", int_range=(3, 9, 2)),
-    ParamSpec("border_rm", 2, "coarse cells ignored at the image border", int_range=(0, 16, 1)),
-    ParamSpec("max_matches", 0, "keep at most this many matches, strongest first (0 = all)",
-              int_range=(0, 1_000_000, 1)),
-    ParamSpec("resize_long_side", 320, "the long image side the model sees, 64..2048 "
-              "(0 = the input size, which must then be a multiple of 8)", int_range=(0, 2048, 1)),
+    *MATCH_PARAMETERS,
     ParamSpec("ransac_threshold_px", 1.0, "student/teacher: RANSAC inlier threshold in pixels (essential "
               "matrix / PnP)", float_range=(0.05, 50.0)),
     ParamSpec("ransac_confidence", 0.99999, "student/teacher: RANSAC confidence", float_range=(0.5, 0.9999999)),
@@ -139,21 +190,26 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               int_range=(5, 100_000, 1)),
     ParamSpec("sync_slop", 0.02, "largest stamp difference (s) within a synchronised set",
               float_range=(0.0, 1.0)),
-    ParamSpec("sync_queue_size", 10, "messages kept per input while waiting for partners",
+    ParamSpec("sync_queue_size", 30, "messages kept per input while waiting for partners (30: 1 s at 30 Hz, "
+              "so that a reliable repair of one stream's image does not cost its pair)",
               int_range=(1, 1000, 1)),
-    ParamSpec("qos", "sensor_data", "input QoS: sensor_data (best effort; also receives reliable "
-              "publishers) or reliable", choices=("sensor_data", "reliable"), read_only=True),
+    ParamSpec("camera_info_wait", 0.5, "longest wait (s) of a synchronised set for the camera_info of its "
+              "stamp; then (or when stamps never match) the latest camera_info is used, counted as "
+              "problem.camera_info_unmatched", float_range=(0.0, 10.0)),
+    ParamSpec("qos", "reliable", "input QoS: reliable (keep last max(sync_queue_size, 60); loses no image "
+              "of a reliable publisher) or sensor_data (best effort: also receives best-effort publishers, "
+              "but Fast DDS drops images over 512 KB sent by UDP fragments under load; see README)",
+              choices=QOS_CHOICES, read_only=True),
     ParamSpec("device", "cpu", "torch device of the model; a change reloads it", choices=("cpu", "cuda")),
-    ParamSpec("threads", 0, "CPU threads of torch and OpenCV (0 = leave their defaults); on shared cores 1 "
-              "is often fastest", int_range=(0, 256, 1), read_only=True),
     ParamSpec("publish_debug_image", True, "student/teacher: draw matches on debug_image (only while it has "
               "subscribers)"),
     ParamSpec("diagnostics_period", 1.0, "seconds between /diagnostics messages",
               float_range=(0.05, 60.0), read_only=True),
     ParamSpec("frontend_depth", False, "frontend: also subscribe depth (16UC1 mm or 32FC1 m), synchronised "
               "with image; a segment that starts with depth is metric, else scale-free", read_only=True),
-    ParamSpec("odom_frame", "odom", "frontend: frame_id of odometry, the first frame's camera (optical axes: "
-              "x right, y down, z forward)"),
+    *FRAME_PARAMETERS,
+    ParamSpec("publish_tf", True, "frontend: broadcast odom_frame -> base_frame (or the camera frame) and "
+              "odom_frame -> keyframe_frame on /tf (needs tf2_msgs)"),
     *FRONTEND_PARAMETERS,
 )
 SPECS: dict[str, ParamSpec] = {spec.name: spec for spec in PARAMETERS}
@@ -169,12 +225,13 @@ class NodeConfig:
     qos: str
     sync_slop: float
     sync_queue_size: int
+    camera_info_wait: float
     threads: int
     publish_debug_image: bool
     diagnostics_period: float
     pipeline: PipelineSettings
     frontend_depth: bool
-    odom_frame: str
+    frames: OdomFrames
     frontend: FrontEndConfig
 
     @property
@@ -191,26 +248,23 @@ def node_config(values: Mapping[str, Any]) -> NodeConfig:
 
     Each value is checked by its spec (type, range, choices: what ROS checks from the descriptor
     for the live node, checked here too so that every source of values gets the same rules),
-    then what a range cannot express: the matcher's own rules
-    (stfm_core.config.validate_match_settings) and FrontEndConfig's.
+    then what a range cannot express: the matcher's own rules (stfm_core.settings.MatchSettings)
+    and FrontEndConfig's.
     """
     checked = {spec.name: spec.check(values[spec.name]) for spec in PARAMETERS}
     pipeline = PipelineSettings(
-        match_threshold=float(checked["match_threshold"]),
-        window_size=int(checked["window_size"]),
-        border_rm=int(checked["border_rm"]),
-        max_matches=int(checked["max_matches"]) or None,
-        resize_long_side=int(checked["resize_long_side"]) or None,
+        match=match_settings(checked),
         ransac_threshold_px=float(checked["ransac_threshold_px"]),
         ransac_confidence=float(checked["ransac_confidence"]),
         min_inliers=int(checked["min_inliers"]),
     )
-    validate_match_settings(pipeline.match_threshold, pipeline.border_rm, pipeline.window_size,
-                            pipeline.resize_long_side, pipeline.max_matches)
-    if checked["weights"] == SIFT_WEIGHTS and checked["mode"] == "teacher":
-        raise InputError("weights `sift` matches RGB images only; mode teacher needs an RGB-D checkpoint")
-    if not str(checked["odom_frame"]).strip("/"):
-        raise InputError("odom_frame must name a frame, got an empty name")
+    if checked["weights"] in RGB_MATCHER_NAMES and checked["mode"] == "teacher":
+        raise InputError(f"weights `{checked['weights']}` matches RGB images only; mode teacher needs an RGB-D "
+                         "checkpoint")
+    frames = OdomFrames(odom_frame=str(checked["odom_frame"]), base_frame=str(checked["base_frame"]),
+                        keyframe_frame=str(checked["keyframe_frame"]),
+                        T_base_camera=extrinsic_matrix(parse_numbers("camera_extrinsic", checked["camera_extrinsic"])),
+                        publish_tf=bool(checked["publish_tf"]))
     frontend = FrontEndConfig(**{f.name: checked[FRONTEND_PREFIX + f.name] for f in fields(FrontEndConfig)})
     return NodeConfig(
         mode=str(checked["mode"]),
@@ -219,28 +273,62 @@ def node_config(values: Mapping[str, Any]) -> NodeConfig:
         qos=str(checked["qos"]),
         sync_slop=float(checked["sync_slop"]),
         sync_queue_size=int(checked["sync_queue_size"]),
+        camera_info_wait=float(checked["camera_info_wait"]),
         threads=int(checked["threads"]),
         publish_debug_image=bool(checked["publish_debug_image"]),
         diagnostics_period=float(checked["diagnostics_period"]),
         pipeline=pipeline,
         frontend_depth=bool(checked["frontend_depth"]),
-        odom_frame=str(checked["odom_frame"]),
+        frames=frames,
         frontend=frontend,
     )
+
+
+def parse_numbers(name: str, text: str) -> list[float]:
+    """A parameter holding numbers separated by spaces or commas -> floats; raises InputError."""
+    try:
+        return [float(v) for v in str(text).replace(",", " ").split()]
+    except ValueError:
+        raise InputError(f"{name} takes numbers separated by spaces, got {text!r}") from None
+
+
+def _limits(spec: ParamSpec) -> str:
+    """The range or choices of a parameter as help text shows them ("" when it has none)."""
+    if spec.int_range is not None:
+        lo, hi, step = spec.int_range
+        return f"[{lo}..{hi}{', step ' + str(step) if step > 1 else ''}]"
+    if spec.float_range is not None:
+        return f"[{spec.float_range[0]:g}..{spec.float_range[1]:g}]"
+    if spec.choices is not None:
+        return f"[{'|'.join(spec.choices)}]"
+    return ""
 
 
 def help_text() -> str:
     """The parameter table as printed by ``matcher_node --help``."""
     lines = []
     for spec in PARAMETERS:
-        limits = ""
-        if spec.int_range is not None:
-            lo, hi, step = spec.int_range
-            limits = f" [{lo}..{hi}{', step ' + str(step) if step > 1 else ''}]"
-        elif spec.float_range is not None:
-            limits = f" [{spec.float_range[0]:g}..{spec.float_range[1]:g}]"
-        elif spec.choices is not None:
-            limits = f" [{'|'.join(spec.choices)}]"
+        limits = _limits(spec)
         ro = " (read-only)" if spec.read_only else ""
-        lines.append(f"  {spec.name} = {spec.default!r}{limits}{ro}\n      {spec.description}")
+        lines.append(f"  {spec.name} = {spec.default!r}{' ' + limits if limits else ''}{ro}\n      {spec.description}")
     return "\n".join(lines)
+
+
+def params_yaml() -> str:
+    """config/matcher.yaml: every parameter at its default, its range as a comment."""
+    lines = ["# Defaults of stfm_ros matcher_node, written from the table in stfm_ros/parameters.py by",
+             "#   python -m stfm_ros.parameters > config/matcher.yaml",
+             "# (a test checks that this file is what that prints; what each one does: matcher_node --help).",
+             "# ros2 run stfm_ros matcher_node --ros-args --params-file config/matcher.yaml",
+             "/**:", "  ros__parameters:"]
+    for spec in PARAMETERS:
+        value = yaml.safe_dump(spec.default, default_flow_style=True).removesuffix("\n").removesuffix("\n...")
+        setting = SETTINGS.get(spec.name)
+        none = f"{setting.none_as} = {setting.none_doc}" if setting is not None and setting.optional else ""
+        notes = [n for n in (_limits(spec), none, "read-only" if spec.read_only else "") if n]
+        lines.append(f"    {spec.name}: {value}" + (f"  # {', '.join(notes)}" if notes else ""))
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(params_yaml(), end="")

@@ -14,53 +14,41 @@ the pose was skipped is said.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Any, Optional, Union
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Optional
 
 import numpy as np
 
 from stfm_core import Matcher
+from stfm_core.camera import CameraModel, CameraModelError
 from stfm_core.errors import InputError
-from stfm_core.frontend import SiftMatcher
-from stfm_core.geometry import RelativePose, estimate_pose_pnp, estimate_relative_pose, se3_inverse
+from stfm_core.matchers import PairMatcher
+from stfm_core.pose import EstimatedPose, essential_pose, pnp_pose
+from stfm_core.settings import MatchSettings
 
-from .conversions import camera_info_to_K, depth_to_metres, image_to_matcher_input, match_dtype, stamp_to_ns
+from .conversions import depth_to_metres, image_to_matcher_input, stamp_to_ns
 from .problems import InputProblem, ProblemKind
-
-# Translation variance (m^2) published when only the direction of the translation is known (the
-# student's essential matrix has no scale): large enough that any fusion ignores the magnitude.
-UNKNOWN_SCALE_VARIANCE = 1e6
-
-# What a node runs: the stfm model, or OpenCV SIFT (``weights: sift``) as a classical baseline.
-AnyMatcher = Union[Matcher, SiftMatcher]
 
 
 @dataclass(frozen=True)
 class PipelineSettings:
     """Matcher settings (applied to the model before each pair) and pose-estimation settings.
 
-    ``max_matches`` / ``resize_long_side`` None: keep all matches / the input size.
+    ``match``: the stfm matcher's live settings (stfm_core.settings.MatchSettings, checked there).
     ``ransac_threshold_px``: inlier threshold in pixels (essential matrix and PnP reprojection).
     ``min_inliers``: fewer RANSAC inliers than this and no pose is reported.
     """
 
-    match_threshold: float = 0.2
-    window_size: int = 5
-    border_rm: int = 2
-    max_matches: Optional[int] = None
-    resize_long_side: Optional[int] = 320
+    match: MatchSettings = MatchSettings()
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.99999
     min_inliers: int = 15
 
-    def apply_to(self, matcher: AnyMatcher) -> None:
-        """Set the live matcher attributes (validated by the matcher; raises InputError). Other
-        pair matchers (SiftMatcher) have none of these settings and are left as they are."""
-        if not isinstance(matcher, Matcher):
-            return
-        for name in ("match_threshold", "window_size", "border_rm", "max_matches", "resize_long_side"):
-            if getattr(matcher, name) != getattr(self, name):
-                setattr(matcher, name, getattr(self, name))
+    def apply_to(self, matcher: PairMatcher) -> None:
+        """Give the stfm matcher these match settings. Other pair matchers (SiftMatcher) have none
+        of these settings and are left as they are."""
+        if isinstance(matcher, Matcher) and matcher.settings != self.match:
+            matcher.settings = self.match
 
 
 @dataclass
@@ -86,7 +74,9 @@ class Problem:
 @dataclass
 class DecodedPair:
     """Numpy inputs of one pair. image: uint8 (H, W) or (H, W, 3) RGB; depth: (H, W) float32 metres
-    (0 = invalid) or None; K: (3, 3) float64 or None when camera_info is missing or unusable."""
+    (0 = invalid) or None; K: (3, 3) float64 intrinsics of the undistorted coordinates (camera.K),
+    or None when camera_info is missing or unusable; camera: the model that undistorts the raw
+    keypoints (None: K is a distortion-free pinhole)."""
 
     stamp_ns: int
     frame_id: str
@@ -97,62 +87,19 @@ class DecodedPair:
     K0: Optional[np.ndarray]
     K1: Optional[np.ndarray]
     problems: list[Problem] = field(default_factory=list)
+    camera0: Optional[CameraModel] = None
+    camera1: Optional[CameraModel] = None
+    camera_problem: Optional[Problem] = None  # why a camera_info cannot give a pose (then its K is None)
 
 
-@dataclass
-class PoseEstimate:
-    """Relative pose ``X1 = R X0 + t`` (T_0to1) with its quality.
-
-    metric: True when t is in metres (teacher/PnP), False when t is a unit direction (student).
-    covariance: (6, 6) over (x, y, z, rot x, rot y, rot z) of the published pose (camera 1 in
-    camera 0's frame); for a unit direction the translation block is UNKNOWN_SCALE_VARIANCE.
-    """
-
-    relative: RelativePose
-    metric: bool
-    covariance: np.ndarray
-
-    @property
-    def T_1in0(self) -> np.ndarray:
-        """(4, 4) pose of camera 1 in camera 0's frame (maps camera-1 points to camera-0 points)."""
-        return se3_inverse(self.relative.T_0to1)
-
-    @property
-    def num_inliers(self) -> int:
-        return self.relative.num_inliers
-
-
-@dataclass
-class MatchedPair:
-    """A decoded pair and its matches, before the pose.
-
-    matches: (N,) structured array of match_dtype: float32 x0 y0 x1 y1 confidence (pixels of the
-    images as given; + depth0 in metres at (x0, y0), 0 = invalid, in teacher mode), strongest first.
-    """
-
-    decoded: DecodedPair
-    matches: np.ndarray
-    decode_s: float
-    match_s: float
-
-    @property
-    def stamp_ns(self) -> int:
-        return self.decoded.stamp_ns
-
-    @property
-    def frame_id(self) -> str:
-        return self.decoded.frame_id
-
-    @property
-    def keypoints(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 2) float64 pixels in image0 and image1."""
-        m = self.matches
-        return np.stack([m["x0"], m["y0"]], 1).astype(np.float64), np.stack([m["x1"], m["y1"]], 1).astype(np.float64)
+# The pose of a pair with its covariance: stfm_core.pose.EstimatedPose (relative = T_0to1, metric,
+# covariance of the published pose of camera 1 in camera 0's frame, T_1in0, num_inliers).
+PoseEstimate = EstimatedPose
 
 
 @dataclass
 class Timings:
-    """Seconds spent in each stage of one pair."""
+    """Seconds spent in each stage of one pair (pose_s: 0 until the pose is estimated)."""
 
     decode_s: float = 0.0
     match_s: float = 0.0
@@ -164,35 +111,41 @@ class Timings:
 
 
 @dataclass
-class PairResult:
+class PairMatches:
+    """A decoded pair and its matches, before the pose: the matcher's MatchResult arrays as it
+    gave them, strongest first, in pixels of the images as given (x right, y down).
+
+    keypoints0, keypoints1: (N, 2) float32; confidence: (N,) float32; depth0: (N,) float32 metres
+    of depth0 at keypoints0 (nearest pixel, 0 = invalid) in teacher mode, else None. stamp_ns and
+    frame_id are image0's (the header of every output). messages.py lays them out as messages.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    decoded: DecodedPair
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    confidence: np.ndarray
+    depth0: Optional[np.ndarray]
+    timings: Timings
+
+    @property
+    def num_matches(self) -> int:
+        return len(self.confidence)
+
+
+@dataclass
+class PairResult(PairMatches):
     """Everything the pipeline found for one pair: the matches and the pose.
 
     pose: None when skipped, and then pose_skipped_reason says why. inliers: (N,) bool over the
     matches, or None. problems: what was wrong with the pair without stopping it.
     """
 
-    matched: MatchedPair
-    pose: Optional[PoseEstimate]
-    pose_skipped_reason: Optional[str]
-    inliers: Optional[np.ndarray]
-    problems: list[Problem]
-    timings: Timings
-
-    @property
-    def stamp_ns(self) -> int:
-        return self.matched.stamp_ns
-
-    @property
-    def frame_id(self) -> str:
-        return self.matched.frame_id
-
-    @property
-    def matches(self) -> np.ndarray:
-        return self.matched.matches
-
-    @property
-    def decoded(self) -> DecodedPair:
-        return self.matched.decoded
+    pose: Optional[PoseEstimate] = None
+    pose_skipped_reason: Optional[str] = None
+    inliers: Optional[np.ndarray] = None
+    problems: list[Problem] = field(default_factory=list)
 
 
 class MatchingPipeline:
@@ -203,19 +156,24 @@ class MatchingPipeline:
     a node can swap weights or change thresholds from another thread without locks.
     """
 
-    def __init__(self, matcher: AnyMatcher, settings: PipelineSettings = PipelineSettings()) -> None:
+    def __init__(self, matcher: PairMatcher, settings: PipelineSettings = PipelineSettings()) -> None:
         self.matcher = matcher
         self.settings = settings
+        self._said: set[str] = set()  # CAMERA_INFO_SCALED notices already reported
 
     def process(self, inputs: PairMessages) -> PairResult:
         """Run one pair. Raises InputProblem when the pair cannot be matched at all."""
         return self.estimate(self.match(inputs))
 
-    def match(self, inputs: PairMessages) -> MatchedPair:
+    def match(self, inputs: PairMessages) -> PairMatches:
         """Decode and match. Raises InputProblem when the pair cannot be matched at all."""
         matcher = self.matcher
         t0 = time.perf_counter()
         decoded = decode_pair(inputs, need_depth=matcher.is_teacher)
+        # A scaled camera_info is said once per size change, not on every pair.
+        decoded.problems = [p for p in decoded.problems
+                            if p.kind is not ProblemKind.CAMERA_INFO_SCALED or p.message not in self._said]
+        self._said.update(p.message for p in decoded.problems if p.kind is ProblemKind.CAMERA_INFO_SCALED)
         t1 = time.perf_counter()
         self.settings.apply_to(matcher)
         try:
@@ -223,27 +181,26 @@ class MatchingPipeline:
         except InputError as exc:
             raise InputProblem(ProblemKind.MATCHER_ERROR, f"the matcher rejected the pair: {exc}") from exc
         t2 = time.perf_counter()
-        matches = np.empty(len(result), dtype=match_dtype(with_depth=matcher.is_teacher))
-        matches["x0"], matches["y0"] = result.keypoints0[:, 0], result.keypoints0[:, 1]
-        matches["x1"], matches["y1"] = result.keypoints1[:, 0], result.keypoints1[:, 1]
-        matches["confidence"] = result.confidence
-        if decoded.depth0 is not None:
-            matches["depth0"] = sample_depth(decoded.depth0, result.keypoints0)
-        return MatchedPair(decoded=decoded, matches=matches, decode_s=t1 - t0, match_s=t2 - t1)
+        return PairMatches(
+            stamp_ns=decoded.stamp_ns, frame_id=decoded.frame_id, decoded=decoded,
+            keypoints0=np.asarray(result.keypoints0, np.float32).reshape(-1, 2),
+            keypoints1=np.asarray(result.keypoints1, np.float32).reshape(-1, 2),
+            confidence=np.asarray(result.confidence, np.float32).reshape(-1),
+            depth0=None if decoded.depth0 is None else sample_depth(decoded.depth0, result.keypoints0),
+            timings=Timings(decode_s=t1 - t0, match_s=t2 - t1))
 
-    def estimate(self, matched: MatchedPair) -> PairResult:
+    def estimate(self, matches: PairMatches) -> PairResult:
         """Add the relative pose (or the reason there is none)."""
         t0 = time.perf_counter()
-        kpts0, kpts1 = matched.keypoints
-        pose, pose_problem = estimate_pose(kpts0, kpts1, matched.decoded, self.settings)
-        pose_s = time.perf_counter() - t0
+        kpts0, kpts1 = matches.keypoints0.astype(np.float64), matches.keypoints1.astype(np.float64)
+        pose, pose_problem = estimate_pose(kpts0, kpts1, matches.decoded, self.settings)
+        timings = replace(matches.timings, pose_s=time.perf_counter() - t0)
         return PairResult(
-            matched=matched,
+            **{f.name: getattr(matches, f.name) for f in fields(PairMatches)} | {"timings": timings},
             pose=pose,
             pose_skipped_reason=None if pose_problem is None else pose_problem.message,
             inliers=None if pose is None else pose.relative.inliers,
-            problems=matched.decoded.problems + ([pose_problem] if pose_problem is not None else []),
-            timings=Timings(decode_s=matched.decode_s, match_s=matched.match_s, pose_s=pose_s),
+            problems=matches.decoded.problems + ([pose_problem] if pose_problem is not None else []),
         )
 
 
@@ -262,12 +219,40 @@ def decode_pair(inputs: PairMessages, need_depth: bool) -> DecodedPair:
     if need_depth:
         depth0 = decode_depth(inputs.depth0, image0, "depth0", problems)
         depth1 = decode_depth(inputs.depth1, image1, "depth1", problems)
-    K0, K1 = camera_info_to_K(inputs.camera_info0), camera_info_to_K(inputs.camera_info1)
+    camera0, camera_problem0 = decode_camera(inputs.camera_info0, image0, "camera_info0", problems)
+    camera1, camera_problem1 = decode_camera(inputs.camera_info1, image1, "camera_info1", problems)
     return DecodedPair(
         stamp_ns=stamp_to_ns(inputs.image0.header.stamp),
         frame_id=str(inputs.image0.header.frame_id),
-        image0=image0, image1=image1, depth0=depth0, depth1=depth1, K0=K0, K1=K1, problems=problems,
+        image0=image0, image1=image1, depth0=depth0, depth1=depth1,
+        K0=None if camera0 is None else camera0.K, K1=None if camera1 is None else camera1.K, problems=problems,
+        camera0=camera0, camera1=camera1, camera_problem=camera_problem0 or camera_problem1,
     )
+
+
+def decode_camera(msg: Optional[Any], image: np.ndarray, name: str,
+                  problems: list[Problem]) -> tuple[Optional[CameraModel], Optional[Problem]]:
+    """camera_info -> the camera model for ``image`` (H, W[, 3]), or (None, why not).
+
+    Missing or without a usable K: (None, None) (estimate_pose says camera_info_missing).
+    An unsupported distortion, or a size of another aspect ratio than the image: (None, the
+    problem). A size of the same aspect ratio: the model with K scaled, and a
+    CAMERA_INFO_SCALED notice appended to ``problems``.
+    """
+    if msg is None:
+        return None, None
+    try:
+        camera = CameraModel.from_camera_info(msg)
+        camera, note = camera.for_image(image.shape[1], image.shape[0])
+    except CameraModelError as exc:
+        if exc.reason == "invalid":
+            return None, None
+        kind = (ProblemKind.CAMERA_INFO_SIZE_MISMATCH if exc.reason == "size_mismatch"
+                else ProblemKind.CAMERA_INFO_UNUSABLE)
+        return None, Problem(kind, f"no pose: {name}: {exc}")
+    if note is not None:
+        problems.append(Problem(ProblemKind.CAMERA_INFO_SCALED, f"{name}: {note}"))
+    return camera, None
 
 
 def decode_message(decoder: Any, msg: Any, name: str) -> Any:
@@ -310,50 +295,32 @@ def sample_depth(depth: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
 def estimate_pose(
     kpts0: np.ndarray, kpts1: np.ndarray, decoded: DecodedPair, settings: PipelineSettings
 ) -> tuple[Optional[PoseEstimate], Optional[Problem]]:
-    """Relative pose of the pair (metric by PnP when depth0 is there), or (None, why not)."""
+    """Relative pose of the pair from raw-pixel matches (N, 2), (N, 2): undistorted with the
+    pair's camera models, then metric by PnP when depth0 is there, else the essential matrix
+    (stfm_core.pose, which also gives the covariance); or (None, why not)."""
+    if decoded.camera_problem is not None:
+        return None, decoded.camera_problem
     missing = [name for name, K in (("camera_info0", decoded.K0), ("camera_info1", decoded.K1)) if K is None]
     if missing:
         return None, Problem(ProblemKind.CAMERA_INFO_MISSING,
                              f"no pose: {' and '.join(missing)} missing or without a usable K (all zero?)")
     assert decoded.K0 is not None and decoded.K1 is not None
+    camera0 = decoded.camera0 or CameraModel.pinhole(decoded.K0)
+    camera1 = decoded.camera1 or CameraModel.pinhole(decoded.K1)
+    undistorted0, undistorted1 = camera0.undistort(kpts0), camera1.undistort(kpts1)
     metric = decoded.depth0 is not None
     if decoded.depth0 is not None:
-        relative = estimate_pose_pnp(kpts0, kpts1, decoded.depth0, decoded.K0, decoded.K1,
-                                     thresh_px=settings.ransac_threshold_px,
-                                     confidence=settings.ransac_confidence)
+        # Depth is registered to the raw image: looked up at the raw keypoints.
+        depth_at_kpts0 = sample_depth(decoded.depth0, kpts0)
+        pose = pnp_pose(undistorted0, undistorted1, depth_at_kpts0, camera0.K, camera1.K,
+                        thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence)
     else:
-        relative = estimate_relative_pose(kpts0, kpts1, decoded.K0, decoded.K1,
-                                          thresh_px=settings.ransac_threshold_px,
-                                          confidence=settings.ransac_confidence)
+        pose = essential_pose(undistorted0, undistorted1, camera0.K, camera1.K,
+                              thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence)
     method = "PnP" if metric else "essential-matrix"
-    if relative is None:
+    if pose is None:
         return None, Problem(ProblemKind.POSE_FAILED, f"no pose: {method} RANSAC found none from {len(kpts0)} matches")
-    if relative.num_inliers < settings.min_inliers:
+    if pose.num_inliers < settings.min_inliers:
         return None, Problem(ProblemKind.POSE_FAILED,
-                             f"no pose: {relative.num_inliers} {method} inliers < min_inliers {settings.min_inliers}")
-    focal = float(np.mean([decoded.K0[0, 0], decoded.K0[1, 1], decoded.K1[0, 0], decoded.K1[1, 1]]))
-    inlier_depth = None if decoded.depth0 is None else sample_depth(decoded.depth0, kpts0[relative.inliers])
-    covariance = pose_covariance(relative.num_inliers, focal, settings.ransac_threshold_px, inlier_depth)
-    return PoseEstimate(relative=relative, metric=metric, covariance=covariance), None
-
-
-def pose_covariance(num_inliers: int, focal_px: float, noise_px: float,
-                    inlier_depth: Optional[np.ndarray]) -> np.ndarray:
-    """First-order (6, 6) covariance over (x, y, z, rot x, rot y, rot z).
-
-    Why this shape: with n inliers of pixel noise ~noise_px, a direction is known to about
-    noise_px / f / sqrt(n) rad. Rotation gets that variance; a metric translation gets it scaled
-    by the median inlier depth (inlier_depth, metres: an angular error at the scene's distance).
-    Without depth the translation is a unit direction with no scale, and its block says so with
-    UNKNOWN_SCALE_VARIANCE.
-    """
-    angle_var = (noise_px / focal_px) ** 2 / max(num_inliers, 1)
-    covariance = np.zeros((6, 6))
-    covariance[3:, 3:] = np.eye(3) * angle_var
-    if inlier_depth is None:
-        covariance[:3, :3] = np.eye(3) * UNKNOWN_SCALE_VARIANCE
-    else:
-        valid = inlier_depth[inlier_depth > 0]
-        scale = float(np.median(valid)) if valid.size else 1.0
-        covariance[:3, :3] = np.eye(3) * angle_var * scale ** 2
-    return covariance
+                             f"no pose: {pose.num_inliers} {method} inliers < min_inliers {settings.min_inliers}")
+    return pose, None

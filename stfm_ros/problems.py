@@ -26,10 +26,16 @@ class ProblemKind(str, enum.Enum):
     DEPTH_MISSING = "depth_missing"
     DEPTH_NONFINITE = "depth_nonfinite"  # NaN/inf depth pixels (treated as invalid); a notice
     CAMERA_INFO_MISSING = "camera_info_missing"  # no K or an all-zero K: matches only, no pose
+    CAMERA_INFO_UNUSABLE = "camera_info_unusable"  # an unsupported distortion model / D: matches, no pose
+    CAMERA_INFO_SIZE_MISMATCH = "camera_info_size_mismatch"  # camera_info for another aspect ratio: no pose
+    CAMERA_INFO_SCALED = "camera_info_scaled"  # camera_info for another size, same aspect: K scaled; a notice
+    ZERO_STAMP = "zero_stamp"  # an image stamped 0 (no clock): the front end cannot order it
+    CAMERA_INFO_UNMATCHED = "camera_info_unmatched"  # no camera_info of the image's stamp: the latest used; a notice
     POSE_FAILED = "pose_failed"  # RANSAC found no pose or too few inliers
     MATCHER_ERROR = "matcher_error"  # the model raised on this pair
     MODEL_UNAVAILABLE = "model_unavailable"  # a pair skipped: no weights loaded (yet)
     MODEL_LOAD_FAILED = "model_load_failed"  # (re)loading weights failed; the previous model, if any, stays
+    INPUT_LOST = "input_lost"  # messages DDS reports lost before they reached the node (best-effort QoS)
     UNSYNCHRONISED = "unsynchronised"  # a message evicted from the synchroniser without a partner
     DROPPED = "dropped"  # a synchronised pair replaced by a newer one before the worker took it
 

@@ -6,14 +6,12 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import sys
 import subprocess
+import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-import threading
-import time
-from typing import Any, Callable, Iterator, Optional, Sequence, TypeVar
+from typing import Any, Callable, Iterator, Sequence
 
 import pytest
 
@@ -140,22 +138,6 @@ def embedded_student():
         return Matcher.from_pretrained()
     except MissingWeightsError as exc:
         pytest.skip(f"embedded student weights not trained yet: {exc}")
-
-
-T = TypeVar("T")
-
-
-def wait_on(cond: threading.Condition, predicate: Callable[[], Optional[T]], what: str, timeout: float) -> T:
-    """predicate() once it is neither None nor False, re-checked whenever `cond` is notified and every
-    0.1 s (graph changes arrive without a message); AssertionError naming `what` after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    with cond:
-        while (value := predicate()) is None or value is False:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-            cond.wait(min(remaining, 0.1))
-        return value
 
 
 @contextlib.contextmanager

@@ -14,7 +14,8 @@ import torch
 from stfm_core.data.megadepth import MegaDepthPairs, minmax_normalise_pair
 from stfm_core.data.sample import PairBatch, RGBDPair, collate_pairs
 from stfm_core.data.scannet import ScanNetPairs
-from stfm_core.data.synthetic import SyntheticConfig, SyntheticScenes
+from stfm_core.data.synthetic import SyntheticScenes
+from stfm_core.data.synthetic_scene import SyntheticConfig
 from stfm_core.errors import InputError
 from stfm_core.geometry import make_se3, se3_inverse
 

@@ -14,15 +14,13 @@ from stfm_core.data.sequence import StereoFrame, render_sequence
 from stfm_core.data.synthetic import (
     TRAIN_SEEDS,
     VALIDATION_SEEDS,
-    Faces,
-    PinholeView,
-    SyntheticConfig,
     SyntheticPairDataset,
     SyntheticScenes,
-    cast_rays,
     look_at,
     pair_overlap,
 )
+from stfm_core.data.synthetic_render import cast_rays
+from stfm_core.data.synthetic_scene import Faces, PinholeView, SyntheticConfig
 from stfm_core.data.textures import TextureKind
 from stfm_core.geometry import rotation_angle_deg, se3_inverse
 
@@ -302,3 +300,117 @@ def test_sequence_is_deterministic_and_noisy_by_default() -> None:
     np.testing.assert_array_equal(a[1].T_world_left, b[1].T_world_left)
     assert (a[0].left_depth == 0).any(), "sensor holes by default"
     assert not np.array_equal(a[0].left, a[1].left)
+
+
+# ---------------------------------------------------------------------------------------------
+# Families of the native-resolution mix (data/mixture.py): exact ground truth for each
+
+
+def _photo_dir(tmp_path: Path) -> Path:
+    """Two smooth random photos: coarse enough that minified views still agree pixel by pixel."""
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "b.png"):
+        image = (rng.random((6, 8, 3)) * 255).astype(np.uint8)
+        image = cv2.resize(image, (400, 300), interpolation=cv2.INTER_CUBIC)
+        assert cv2.imwrite(str(tmp_path / name), image)
+    return tmp_path
+
+
+def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(tmp_path: Path) -> None:
+    from stfm_core.data.photo_planes import PhotoPlanes
+    planes = PhotoPlanes(_photo_dir(tmp_path), size=(160, 120), photometric=False)
+    rolls, scales = [], []
+    for seed in range(8):
+        pair = planes.render_pair(seed, wide=True)
+        H0, H1 = planes.homographies(seed, wide=True)
+        H_0to1 = H1 @ np.linalg.inv(H0)
+        ys, xs = np.nonzero(pair.depth0 > 0)
+        z = pair.depth0[ys, xs].astype(np.float64)
+        K = pair.K0
+        X0 = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        p1 = (X0 @ pair.T_0to1[:3, :3].T + pair.T_0to1[:3, 3]) @ pair.K1.T
+        by_depth = p1[:, :2] / p1[:, 2:]
+        h = np.stack([xs, ys, np.ones_like(xs)], axis=1) @ H_0to1.T
+        by_homography = h[:, :2] / h[:, 2:]
+        # depth is float32: metres to ~1e-7 relative, a few 1e-5 px after the warp
+        assert np.abs(by_depth - by_homography).max() < 1e-3, pair.name
+        warp = _pair_reprojection(pair)
+        assert len(warp.rel_error) > 200 and np.median(np.abs(warp.rel_error)) < 1e-4
+        difference = np.abs(warp.colour0 - warp.colour1).mean(axis=1)
+        shuffled = np.abs(warp.colour0 - np.roll(warp.colour1, 7, axis=0)).mean(axis=1)
+        assert np.median(difference) < 4.0 and np.median(shuffled) > 3 * np.median(difference), pair.name
+        R = pair.T_0to1[:3, :3]
+        rolls.append(np.rad2deg(np.arctan2(R[1, 0], R[0, 0])))  # rotation about the optical axis
+        depth_ratio = np.median(pair.depth0[pair.depth0 > 0]) / np.median(pair.depth1[pair.depth1 > 0])
+        scales.append(depth_ratio)
+    assert max(np.abs(rolls)) > 15, "in-plane rotations up to 30 degrees"
+    assert min(scales) < 0.75 and max(scales) > 1.35, "scale changes towards 0.5x and 2x"
+
+
+def test_street_pairs_move_forward_with_exact_depth_to_80_m() -> None:
+    from stfm_core.data.street import STREET, StreetScenes
+    scenes = StreetScenes(size=(160, 120), preset=STREET, photometric=False)
+    far = []
+    for seed in range(4):
+        pair = scenes.render_pair(seed)
+        t = pair.T_0to1[:3, 3]
+        assert abs(t[2]) > 0.4 and abs(t[2]) > 2 * abs(t[0]), "motion along the optical axis"
+        valid = pair.depth0[pair.depth0 > 0]
+        assert 0.5 < len(valid) / pair.depth0.size < 0.99, "sky and the far end have no depth"
+        assert valid.max() <= 80.0 and valid.min() > 0.5
+        far.append(np.percentile(valid, 95))
+        warp = _pair_reprojection(pair)
+        visible = ~warp.occluded
+        assert visible.mean() > 0.5 and warp.see_through.mean() < 0.01, pair.name
+        assert np.median(np.abs(warp.rel_error[visible])) < 1e-4
+        difference = np.abs(warp.colour0[visible] - warp.colour1[visible]).mean(axis=1)
+        assert np.median(difference) < 6.0, pair.name
+    assert max(far) > 30.0, "depth reaches tens of metres"
+
+
+def test_corridor_pairs_have_exact_depth() -> None:
+    from stfm_core.data.street import CORRIDOR, StreetScenes
+    pair = StreetScenes(size=(160, 120), preset=CORRIDOR, photometric=False).render_pair(3)
+    warp = _pair_reprojection(pair)
+    visible = ~warp.occluded
+    assert np.median(np.abs(warp.rel_error[visible])) < 1e-4 and warp.see_through.mean() < 0.01
+
+
+def test_rooms_with_in_plane_rotation_keep_exact_geometry() -> None:
+    config = replace(EXACT, in_plane_rotation_deg=30.0, max_rotation_deg=55.0)
+    scenes = SyntheticScenes(size=(160, 120), config=config)
+    rolls = []
+    for seed in range(4):
+        pair = scenes.render_pair(seed)
+        warp = _pair_reprojection(pair)
+        visible = ~warp.occluded
+        assert np.median(np.abs(warp.rel_error[visible])) < 1e-4, pair.name
+        R = pair.T_0to1[:3, :3]
+        rolls.append(abs(np.rad2deg(np.arctan2(R[1, 0], R[0, 0]))))
+    assert max(rolls) > 8.0
+    # the default config keeps drawing the pairs it always drew
+    np.testing.assert_array_equal(SyntheticScenes(size=(160, 120)).render_pair(5).T_0to1,
+                                  SyntheticScenes(size=(160, 120), config=SyntheticConfig()).render_pair(5).T_0to1)
+
+
+def test_appearance_changes_keep_geometry_and_change_pixels(tmp_path: Path) -> None:
+    from stfm_core.data.appearance import change_appearance, colour_transfer
+    from stfm_core.data.mixture import FAMILIES, TrainingMixture
+    image = SyntheticScenes(size=(160, 120)).render_pair(1).image0
+    changed = [change_appearance(image, np.random.default_rng(s), [np.full((8, 8, 3), (20, 40, 200), np.uint8)])
+               for s in range(6)]
+    assert all(c.shape == image.shape and c.dtype == np.uint8 for c in changed)
+    assert np.mean([np.abs(c.astype(int) - image).mean() for c in changed]) > 10
+    blue = colour_transfer(image, np.full((8, 8, 3), (20, 40, 200), np.uint8), 1.0)
+    assert blue[..., 2].mean() > blue[..., 0].mean() + 0.1, "takes the reference's colours"
+    mixture = TrainingMixture((160, 120), str(_photo_dir(tmp_path)), "v2")
+    seen = {mixture.family(s) for s in range(1000)}
+    assert seen == set(FAMILIES)
+    a, b = mixture.render_pair(357), mixture.render_pair(357)  # deterministic by seed
+    np.testing.assert_array_equal(a.image1, b.image1)
+    np.testing.assert_array_equal(a.depth0, b.depth0)
+    both = TrainingMixture((160, 120), str(tmp_path), "v1+v2")
+    assert {both.family(s) for s in range(0, 1000, 2)} == {"rooms_v1", "photo_planes_v1"}
+    assert {both.family(s) for s in range(1, 1000, 2)} == set(FAMILIES)
+    no_photos = TrainingMixture((160, 120), None, "v2")
+    assert {no_photos.family(s) for s in range(1000)} == {"rooms", "street", "corridor"}

@@ -1,4 +1,4 @@
-"""The main job's parts: the bag player over DDS, the weights fallback, and a small end-to-end run.
+"""The main job's parts: the bag player over DDS, the choice of weights, and a small end-to-end run.
 
 `make demo` itself (20 frames at 320x240) takes about a minute; here it runs on 3 frames at 96x72.
 """
@@ -16,10 +16,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Writer
 
 from stfm_core.data.sequence import render_sequence
-from stfm_core.matcher import EMBEDDED, WEIGHTS_DIR
+from stfm_ros.bag_io import canonical_cdr
 from stfm_ros.bag_render import SAMPLE, write_frames
-from stfm_ros.demo import choose_weights
-from stfm_ros.replay import canonical_cdr
+from stfm_ros.demo import WeightsChoice, choose_weights
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 4.0
@@ -64,7 +63,8 @@ def test_player_publishes_the_recorded_messages_at_the_recorded_rate(bag, rclpy_
     finally:
         executor.shutdown(timeout_sec=5)
         node.destroy_node()
-    for topic, cls in ((SAMPLE.image[0], "sensor_msgs/msg/Image"), (SAMPLE.camera_info[0], "sensor_msgs/msg/CameraInfo")):
+    for topic, cls in ((SAMPLE.image[0], "sensor_msgs/msg/Image"),
+                       (SAMPLE.camera_info[0], "sensor_msgs/msg/CameraInfo")):
         # the recorded bytes, in order (DDS pads a payload to a multiple of 4 bytes: canonical_cdr drops that)
         assert [canonical_cdr(raw, cls) for _, raw in received[topic]] == recorded(bag, topic), topic
     arrivals = [t for t, _ in received[SAMPLE.image[0]]]
@@ -78,25 +78,15 @@ def test_player_refuses_a_missing_topic(bag):
     assert result.returncode == 2 and "/nope" in result.stderr
 
 
-def test_explicit_weights_decide_the_mode(lite_teacher_checkpoint, tmp_path):
-    choice = choose_weights(str(lite_teacher_checkpoint), tmp_path)
-    assert (choice.mode, choice.weights, choice.warning) == ("teacher", str(lite_teacher_checkpoint), None)
+def test_explicit_weights_decide_the_mode(lite_teacher_checkpoint, lite_checkpoint):
+    def mode_and_weights(explicit):
+        choice = choose_weights(explicit)
+        return choice.mode, choice.weights
 
-
-@pytest.mark.skipif(any((WEIGHTS_DIR / f).is_file() for f in EMBEDDED.values()),
-                    reason="embedded weights are installed: no fallback happens")
-def test_fallback_while_the_embedded_weights_are_missing(lite_teacher_checkpoint, tmp_path):
-    runs = tmp_path / "runs"
-    (runs / "teacher").mkdir(parents=True)
-    (runs / "teacher" / "model.pt").write_bytes(lite_teacher_checkpoint.read_bytes())
-    choice = choose_weights(None, tmp_path / "work", runs)
-    assert choice.mode == "teacher" and "still being trained" in choice.warning
-    snapshot = Path(choice.weights)
-    assert snapshot.parent == tmp_path / "work" and snapshot.read_bytes() == lite_teacher_checkpoint.read_bytes()
-
-    (runs / "teacher" / "model.pt").write_bytes(b"half-written")  # a training job mid-save: skipped
-    choice = choose_weights(None, tmp_path / "work2", runs)
-    assert choice.mode == "student" and "RANDOM weights" in choice.warning and Path(choice.weights).is_file()
+    assert mode_and_weights(str(lite_teacher_checkpoint)) == ("teacher", str(lite_teacher_checkpoint))
+    assert mode_and_weights(str(lite_checkpoint)) == ("student", str(lite_checkpoint))
+    assert mode_and_weights("sift") == ("student", "sift")
+    assert choose_weights(None) == WeightsChoice("student", "", "embedded student (RGB)")
 
 
 def test_demo_end_to_end_on_a_small_sequence(lite_checkpoint, tmp_path):

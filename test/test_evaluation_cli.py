@@ -13,7 +13,7 @@ import pytest
 from stfm_core import geometry as G
 from stfm_core.evaluation.cli import main
 from stfm_core.evaluation.estimators import OpenCVEstimator
-from stfm_core.evaluation.methods import LearnedMatcher, Method
+from stfm_core.evaluation.methods import Method
 from stfm_core.evaluation.readers import open_dataset
 from stfm_core.evaluation.runner import run_dataset
 
@@ -45,7 +45,8 @@ def _render(T_0to1: np.ndarray, textures: tuple[np.ndarray, np.ndarray]) -> np.n
     s_wall = (8.0 - centre[2]) / dirs[..., 2]
     s_board = (normal @ np.array([0.0, 0.0, 4.0]) - normal @ centre) / (dirs @ normal)
     board_hit = centre + s_board[..., None] * dirs
-    on_board = (s_board > 0) & (np.abs(board_hit[..., 0]) < 1.2) & (np.abs(board_hit[..., 1]) < 1.2) & (s_board < s_wall)
+    on_board = ((s_board > 0) & (np.abs(board_hit[..., 0]) < 1.2) & (np.abs(board_hit[..., 1]) < 1.2)
+                & (s_board < s_wall))
     hit = np.where(on_board[..., None], board_hit, centre + s_wall[..., None] * dirs)
     image = np.zeros((H, W, 3), np.uint8)
     for texture, mask, px_per_m in ((textures[0], ~on_board, 60.0), (textures[1], on_board, 200.0)):
@@ -124,7 +125,8 @@ def test_dataset_with_two_estimators_and_max_pairs(shared_root: Path, tmp_path: 
     pytest.importorskip("poselib")
     out = tmp_path / "eval"
     rc = main(["--dataset", "oxford-affine", "--root", str(shared_root / "planar"), "--method", "sift",
-               "--estimator", "opencv", "--estimator", "poselib", "--max-pairs", "1", "--out", str(out), "--no-progress"])
+               "--estimator", "opencv", "--estimator", "poselib", "--max-pairs", "1", "--out", str(out),
+               "--no-progress"])
     assert rc == 0
     results = json.loads((out / "results.json").read_text())["oxford-affine"]
     assert set(results) == {"sift+opencv", "sift+poselib"}
@@ -153,13 +155,16 @@ def test_learned_methods_via_matcher(shared_root: Path, tmp_path: Path) -> None:
         warnings.simplefilter("ignore")  # "random weights" warning, expected here
         student, teacher = Matcher("lite"), Matcher("lite", in_channels=4)
     student.resize_long_side = 160
-    methods = [Method("student", LearnedMatcher(student)), Method("teacher", LearnedMatcher(teacher), needs_depth=True)]
-    assert not methods[0].needs_depth and LearnedMatcher(teacher).needs_depth
+    student.match_threshold = 0.0  # untrained: every mutual nearest neighbour, so there are matches to count
+    methods = [Method("student", student), Method("teacher", teacher)]
+    assert not methods[0].needs_depth and methods[1].needs_depth
     reader = open_dataset("scannet", shared_root / "scene")
     outcome = run_dataset(reader, methods, [OpenCVEstimator()], tmp_path, max_pairs=1, progress=False)
     assert outcome.outcomes["teacher"].skipped and not outcome.outcomes["teacher"].results
     student_results = outcome.outcomes["student"].results
-    assert len(student_results) == 1 and student_results[0].num_matches >= 0
+    pair = reader.load(0)
+    expected = len(student.match(pair.image0, pair.image1))  # what the student itself finds on that pair
+    assert len(student_results) == 1 and student_results[0].num_matches == expected > 0
     assert set(outcome.summary()) == {"student"}
     assert not list((tmp_path / "figures" / "scannet").glob("teacher_*.png"))
 

@@ -149,7 +149,8 @@ def test_homography_top_1000_by_confidence() -> None:
     kpts1 = np.concatenate([rng.uniform([0, 0], [639, 479], (800, 2)), good + [2.0, 1.0]])
     conf = np.concatenate([np.zeros(800), np.ones(1000)])
     H_gt = np.array([[1.0, 0, 2.0], [0, 1.0, 1.0], [0, 0, 1.0]])
-    result = HomographyProtocol().evaluate(EvalPair("t", BLANK, BLANK, HomographyGT(H_gt)), Matches(kpts0, kpts1, conf, 0.0), OpenCVEstimator())
+    result = HomographyProtocol().evaluate(EvalPair("t", BLANK, BLANK, HomographyGT(H_gt)),
+                                           Matches(kpts0, kpts1, conf, 0.0), OpenCVEstimator())
     assert result.corner_error < 1e-6
     assert result.mma[1.0] == pytest.approx(1000 / 1800)
 

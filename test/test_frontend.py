@@ -15,11 +15,13 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from sensor_msgs.msg import CameraInfo
 
 import stfm_core.frontend
 from stfm_core import InputError, Matcher, MatchResult
+from stfm_core.camera import CameraModel
 from stfm_core.data.sequence import StereoFrame, render_sequence
-from stfm_core.data.synthetic import SyntheticConfig
+from stfm_core.data.synthetic_scene import SyntheticConfig
 from stfm_core.frontend import (
     UNOBSERVED_VARIANCE,
     FrameResult,
@@ -31,6 +33,9 @@ from stfm_core.frontend import (
 )
 from stfm_core.frontend.motion import backproject, project
 from stfm_core.geometry import rotation_angle_deg, se3_inverse
+from stfm_ros.conversions import numpy_to_image
+from stfm_ros.frontend_pipeline import FrameMessages, FrontEndPipeline
+from stfm_ros.problems import InputProblem, ProblemKind
 
 EXACT = SyntheticConfig(photometric=False, sensor_noise=False, depth_noise=False)
 # Small images: parallax thresholds scaled down, and a keyframe switch every few frames so that
@@ -253,7 +258,9 @@ def test_metric_scale_with_depth(matcher: str, small_sequence: list[StereoFrame]
         cov = r.covariance
         np.testing.assert_allclose(cov, cov.T)
         if i > 0:
-            assert np.all(np.linalg.eigvalsh(cov) > 0) and np.all(np.sqrt(np.diag(cov)[:3]) < 0.01)
+            # Exact matches still get the matcher's shared-error floor (stfm_core.pose
+            # SYSTEMATIC_PIXEL_STD): a few cm at 160x120 pixels, metres would be a broken model.
+            assert np.all(np.linalg.eigvalsh(cov) > 0) and np.all(np.sqrt(np.diag(cov)[:3]) < 0.05)
             # Odometry uncertainty includes this frame's and accumulates over keyframes.
             assert np.all(np.linalg.eigvalsh(r.world_covariance - cov) > -1e-12)
     first, last = results[1].world_covariance, results[-1].world_covariance
@@ -357,3 +364,89 @@ def test_runs_on_the_stfm_matcher(lite_checkpoint: Path, small_sequence: list[St
 def test_matcher_must_have_match() -> None:
     with pytest.raises(TypeError):
         FrontEnd(object())  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera models and stamps
+
+
+class DistortingMatcher:
+    """The oracle's exact matches as a camera with lens distortion would see them (raw pixels)."""
+
+    def __init__(self, inner: OracleMatcher, camera: CameraModel) -> None:
+        self.inner, self.camera = inner, camera
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
+        r = self.inner.match(image0, image1)
+        return OracleMatcher._result(self.camera.distort(r.keypoints0), self.camera.distort(r.keypoints1))
+
+
+def test_distortion_is_honoured_and_tracks_stay_raw_pixels(small_sequence: list[StereoFrame]) -> None:
+    frames = small_sequence
+    K = frames[0].K
+    camera = CameraModel.from_fields(160, 120, K.ravel(), [-0.25, 0.08, 0.001, -0.001, 0.0], "plumb_bob", None)
+    matcher = DistortingMatcher(OracleMatcher(frames), camera)
+    frontend = FrontEnd(matcher, SMALL)
+    honoured = [frontend.process(f.left, f.stamp_s, camera, depth=f.left_depth) for f in frames]
+    frontend = FrontEnd(matcher, SMALL)
+    ignored = [frontend.process(f.left, f.stamp_s, f.K, depth=f.left_depth) for f in frames]
+
+    def worst_error(results: list[FrameResult]) -> float:
+        return max(np.linalg.norm(r.T_world_camera[:3, 3] - gt_pose(frames, i)[:3, 3]) for i, r in enumerate(results))
+
+    # Honoured: 3.7 mm (depth is looked up at the nearest raw pixel, no longer the oracle's exact
+    # grid pixel); ignored: 48 mm.
+    assert worst_error(honoured) < 5e-3 and worst_error(ignored) > 5 * worst_error(honoured)
+    r = honoured[-1]
+    assert len(r.tracks) > 20
+    # pixels are raw (distorted), normalized are the undistorted rays
+    np.testing.assert_allclose(camera.undistort(r.tracks.pixels), r.tracks.normalized * K[[0, 1], [0, 1]] + K[:2, 2],
+                               atol=1e-3)
+    assert np.abs(camera.undistort(r.tracks.pixels) - r.tracks.pixels).max() > 0.5
+
+
+def _frame_messages(frame: StereoFrame, stamp_ns: int, info_size: tuple[int, int], K: np.ndarray) -> FrameMessages:
+    image = numpy_to_image(frame.left, "rgb8", stamp_ns, "cam")
+    info = CameraInfo(width=info_size[0], height=info_size[1], distortion_model="plumb_bob")
+    info.k = np.asarray(K, np.float64).ravel()
+    info.header = image.header
+    return FrameMessages(image=image, camera_info=info)
+
+
+def test_pipeline_refuses_zero_stamps_and_foreign_camera_info(small_sequence: list[StereoFrame]) -> None:
+    frames = small_sequence
+    pipeline = FrontEndPipeline(OracleMatcher(frames), SMALL)
+    for f in frames[:3]:  # a driver without a clock: every stamp 0
+        with pytest.raises(InputProblem) as info:
+            pipeline.process(_frame_messages(f, 0, (160, 120), f.K))
+        assert info.value.kind is ProblemKind.ZERO_STAMP and "stamp is 0" in str(info.value)
+    assert pipeline.state.frames == 0 and pipeline.state.resets == 0
+    with pytest.raises(InputProblem) as info:  # camera_info of a 4:3 camera on 16:9-shaped data
+        pipeline.process(_frame_messages(frames[0], 10**9, (160, 90), frames[0].K))
+    assert info.value.kind is ProblemKind.CAMERA_INFO_SIZE_MISMATCH and "160x90" in str(info.value)
+    # camera_info for 320x240 on 160x120 images: K scaled, said once, tracking as with the right K
+    K_big = np.array([[2.0, 0.0, 0.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]]) @ frames[0].K
+    records = [pipeline.process(_frame_messages(f, 10**9 + i * 10**8, (320, 240), K_big))
+               for i, f in enumerate(frames[:4])]
+    said = [p for r in records for p in r.problems if p.kind is ProblemKind.CAMERA_INFO_SCALED]
+    assert len(said) == 1 and "320x240" in said[0].message
+    assert all(r.result.status is not TrackingStatus.LOST for r in records)  # no depth: LOW_PARALLAX first
+    assert rotation_angle_deg(records[-1].result.T_world_camera[:3, :3].T @ gt_pose(frames, 3)[:3, :3]) < 0.5
+
+
+def test_published_covariance_says_scale_free(small_sequence: list[StereoFrame]) -> None:
+    """Scale-free odometry is not "metres, uncertain": its published covariance marks the
+    position's magnitude unknown (stfm_core.pose.magnitude_unknown); metric odometry does not."""
+    from stfm_core.frontend import published_covariance
+    from stfm_core.pose import magnitude_unknown
+
+    frames = small_sequence[:8]
+    for depth in (False, True):
+        results = run(FrontEnd(OracleMatcher(frames), SMALL), frames, depth=depth)
+        moved = [r for r in results if np.linalg.norm(r.T_world_camera[:3, 3]) > 0]
+        assert moved and all(r.metric_scale is depth for r in results)
+        for r in moved:
+            published = published_covariance(r.T_world_camera, r.world_covariance, r.metric_scale)
+            assert magnitude_unknown(published, r.T_world_camera[:3, 3]) is (not depth)
+            np.testing.assert_allclose(published, published.T)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -35,7 +37,7 @@ def test_essential_recovers_known_pose() -> None:
     assert err_R < 0.1 and err_t < 0.5
     assert np.isclose(np.linalg.norm(pose.t), 1.0)
     assert pose.inliers.shape == (len(p0),) and pose.inliers.mean() > 0.95
-    # direction, not only up to sign: recoverPose's chirality check picks the right sign.
+    # direction, not only up to sign: the cheirality check picks the right sign.
     assert np.dot(pose.t, T[:3, 3]) > 0
 
 
@@ -176,3 +178,108 @@ def test_pnp_degenerate_points_give_none() -> None:
     assert G.estimate_pose_pnp(line, line + 1.0, depth0, K, K) is None
     same = np.repeat([[320.0, 240.0]], 20, axis=0)  # 20 copies of one point
     assert G.estimate_pose_pnp(same, same, depth0, K, K) is None
+
+
+def _low_parallax_pair(seed: int, noise_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """600 points 1.5-2.5 m away seen from two cameras 1 cm apart (2-3 px of parallax at f = 525),
+    1.3 deg of rotation: a TUM-like small-motion pair. Returns p0, p1 (600, 2) pixels, T_0to1, K."""
+    Kt = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(seed)
+    X0 = np.stack([rng.uniform(-1.2, 1.2, 600), rng.uniform(-0.9, 0.9, 600), rng.uniform(1.5, 2.5, 600)], axis=1)
+    T = G.make_se3(_rotation([0.3, 1.0, 0.2], 1.3), np.array([0.01, 0.002, 0.003]))
+    X1 = X0 @ T[:3, :3].T + T[:3, 3]
+    p0 = X0[:, :2] / X0[:, 2:] * 525.0 + [320.0, 240.0] + rng.normal(0, noise_px, (600, 2))
+    p1 = X1[:, :2] / X1[:, 2:] * 525.0 + [320.0, 240.0] + rng.normal(0, noise_px, (600, 2))
+    return p0, p1, T, Kt
+
+
+@pytest.mark.parametrize("seed", [4, 7, 11, 17])
+def test_essential_low_parallax_pose_is_not_flipped(seed: int) -> None:
+    """On these seeds cv2.recoverPose (OpenCV 5.1) keeps 0 of ~600 points in front and picks a
+    rotation ~180 deg off; the own cheirality check keeps the points and the right rotation."""
+    p0, p1, T, Kt = _low_parallax_pair(seed, noise_px=0.3)
+    pose = G.estimate_relative_pose(p0, p1, Kt, Kt, thresh_px=1.0)
+    assert pose is not None
+    err_R, _ = G.relative_pose_error(pose.R, pose.t, T[:3, :3], T[:3, 3])
+    assert err_R < 0.5
+    assert pose.num_inliers > 350
+    assert np.dot(pose.t, T[:3, 3]) > 0  # in front of the cameras, not mirrored
+
+
+def test_essential_low_parallax_exact_matches_give_exact_pose() -> None:
+    p0, p1, T, Kt = _low_parallax_pair(0, noise_px=0.0)
+    # A tight threshold: at 2-3 px of parallax a 1 px one accepts essential matrices tens of
+    # degrees off in translation (RANSAC does not refine; stfm_core.pose does).
+    pose = G.estimate_relative_pose(p0, p1, Kt, Kt, thresh_px=0.01)
+    assert pose is not None
+    err_R, err_t = G.relative_pose_error(pose.R, pose.t, T[:3, :3], T[:3, 3])
+    assert err_R < 0.01 and err_t < 0.5 and np.dot(pose.t, T[:3, 3]) > 0
+    assert pose.num_inliers == 600
+
+
+def test_triangulated_depths_known_point() -> None:
+    R = _rotation([0.0, 1.0, 0.0], 5.0)
+    t = np.array([-0.2, 0.0, 0.05])
+    X0 = np.array([[0.3, -0.2, 4.0], [-1.0, 0.5, 2.0]])
+    X1 = X0 @ R.T + t
+    d0, d1 = G.triangulated_depths(X0[:, :2] / X0[:, 2:], X1[:, :2] / X1[:, 2:], R, t)
+    np.testing.assert_allclose(d0, X0[:, 2], rtol=1e-9)
+    np.testing.assert_allclose(d1, X1[:, 2], rtol=1e-9)
+
+
+def test_pose_covariance_matches_the_spread_of_the_errors(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With independent Gaussian pixel noise of known sigma and no shared error, the published
+    covariance predicts the errors: median |error| / sigma near 0.674 (a Gaussian's) per axis
+    group; the translation block marks the magnitude unknown along the unit direction."""
+    from stfm_core import pose as P
+
+    monkeypatch.setattr(P, "SYSTEMATIC_PIXEL_STD", 0.0)
+    rotation_z, direction_z = [], []
+    for seed in range(40):
+        _, p0, p1, T = _scene(150, seed=seed)
+        rng = np.random.default_rng(100 + seed)
+        est = P.essential_pose(p0 + rng.normal(0, 0.7, p0.shape), p1 + rng.normal(0, 0.7, p1.shape), K, K, 2.5)
+        assert est is not None and not est.metric
+        T_est, T_gt = est.T_1in0, G.se3_inverse(T)
+        C = est.covariance
+        assert P.magnitude_unknown(C, T_est[:3, 3]) and not P.magnitude_unknown(C * 1e-6, T_est[:3, 3])
+        rotation_z.append(np.abs(P.so3_log(T_gt[:3, :3] @ T_est[:3, :3].T)) / np.sqrt(np.diag(C)[3:]))
+        B = P.direction_basis(T_est[:3, 3])
+        direction_z.append(np.abs(B.T @ (T_gt[:3, 3] / np.linalg.norm(T_gt[:3, 3])))
+                           / np.sqrt(np.diag(B.T @ C[:3, :3] @ B)))
+        assert np.all(np.diag(B.T @ C[:3, :3] @ B) < 1e-2)  # the direction itself is well known
+    assert 0.5 < np.median(rotation_z) < 0.9
+    assert 0.5 < np.median(direction_z) < 0.9
+
+
+def test_pose_covariance_grows_with_the_shared_error() -> None:
+    from stfm_core import pose as P
+
+    _, p0, p1, _ = _scene(300, seed=1)
+    est = P.essential_pose(p0, p1, K, K, 1.0)
+    assert est is not None
+    # exact matches: the noise floor MIN_PIXEL_STD plus n x SYSTEMATIC_PIXEL_STD^2, not zero
+    assert est.residual_std_px == pytest.approx(P.MIN_PIXEL_STD)
+    assert np.all(np.sqrt(np.diag(est.covariance)[3:]) > np.deg2rad(0.005))
+
+
+TUM_FR2_DESK = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum-rgbd" / "fr2_desk"
+
+
+@pytest.mark.skipif(not TUM_FR2_DESK.is_dir(), reason="the shared TUM fr2_desk clip is not here")
+@pytest.mark.parametrize("pair_index", [6, 9])
+def test_real_small_motion_tum_pairs_keep_their_pose(pair_index: int) -> None:
+    """Consecutive fr2_desk frames (0.1 s, ~1 deg, ~2 cm): with SIFT matches, cv2.recoverPose
+    (OpenCV 5.1) keeps 0 points in front on these two pairs and returns a rotation 180 deg off.
+    The shared data is test input only here (nothing is fitted on it)."""
+    from stfm_core.evaluation.readers.tum import TumRgbdReader
+    from stfm_core.matchers import SiftMatcher
+    from stfm_core.pose import essential_pose
+
+    pair = TumRgbdReader(TUM_FR2_DESK, gap=1).load(pair_index)
+    result = SiftMatcher().match(pair.image0, pair.image1)
+    pose = essential_pose(result.keypoints0, result.keypoints1, pair.gt.K0, pair.gt.K1, thresh_px=1.0)
+    assert pose is not None and pose.num_inliers > 250
+    T = pair.gt.T_0to1
+    err_R, _ = G.relative_pose_error(pose.relative.R, pose.relative.t, T[:3, :3], T[:3, 3])
+    assert err_R < 1.0  # ~0.1-0.4 deg; the flipped decomposition is ~180 deg off

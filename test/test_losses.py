@@ -101,7 +101,8 @@ def test_fine_l2_std_by_hand() -> None:
     close(fine_l2_std_loss(t(EXPEC_F), t(EXPEC_F_GT)), expected)
     close(expected, 3 / 14)
     # correct_thr moves the cut: with 2.0 the third match counts too (error 1.5^2, weight 3/7).
-    close(fine_l2_std_loss(t(EXPEC_F), t(EXPEC_F_GT), correct_thr=2.0), (0.05 * 12 / 7 + 0.40 * 6 / 7 + 2.25 * 3 / 7) / 3)
+    close(fine_l2_std_loss(t(EXPEC_F), t(EXPEC_F_GT), correct_thr=2.0),
+          (0.05 * 12 / 7 + 0.40 * 6 / 7 + 2.25 * 3 / 7) / 3)
 
 
 def test_fine_l2_std_gradients_skip_std_and_incorrect() -> None:

@@ -16,10 +16,13 @@ from stfm_core.matcher import WEIGHTS_DIR, resolve_weights
 warnings.filterwarnings("ignore", message=r"Matcher\(.*random weights")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def untrained() -> Matcher:
+    """A fresh untrained lite matcher per test (the tests change its settings; none sees another's)."""
     torch.manual_seed(0)
-    return Matcher("lite", match_threshold=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "random weights": known, test_untrained_says_so checks it
+        return Matcher("lite", match_threshold=0.0)
 
 
 def image(h: int = 120, w: int = 160, seed: int = 0) -> np.ndarray:
@@ -44,16 +47,20 @@ def test_bad_inputs_are_clear_errors(untrained: Matcher) -> None:
 
 
 def test_teacher_needs_depth_of_the_right_shape() -> None:
-    teacher = Matcher("lite", in_channels=4)
+    teacher = Matcher("lite", in_channels=4, match_threshold=0.0)
     rgb = image()
     with pytest.raises(InputError, match="needs depth0 and depth1"):
         teacher.match(rgb, rgb)
     with pytest.raises(InputError, match="depth0 is 10x10 but its image is 160x120"):
         teacher.match(rgb, rgb, np.ones((10, 10), np.float32), np.ones((120, 160), np.float32))
     depth = np.full((120, 160), 2.0, np.float32)
-    depth[0, 0] = np.nan  # NaN and inf count as invalid, not as an error
+    depth[0, 0] = np.nan  # NaN and inf count as invalid (as 0 does), not as an error
     depth[1, 1] = np.inf
-    assert len(teacher.match(rgb, rgb, depth, depth)) >= 0
+    invalid_as_zero = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+    result, expected = teacher.match(rgb, rgb, depth, depth), teacher.match(rgb, rgb, invalid_as_zero, invalid_as_zero)
+    assert len(result) > 0 and np.isfinite(result.keypoints1).all()
+    np.testing.assert_array_equal(result.keypoints0, expected.keypoints0)
+    np.testing.assert_array_equal(result.keypoints1, expected.keypoints1)
 
 
 def test_live_settings_validate_and_apply(untrained: Matcher) -> None:
@@ -62,13 +69,13 @@ def test_live_settings_validate_and_apply(untrained: Matcher) -> None:
     untrained.max_matches = 5
     assert len(untrained.match(rgb, rgb)) == min(5, many)
     untrained.max_matches = None
+    assert len(untrained.match(rgb, rgb)) == many  # None: no limit again
     for name, bad in (("window_size", 4), ("window_size", 11), ("match_threshold", 1.5), ("border_rm", -1),
                       ("resize_long_side", 10), ("precision", "fp16")):
         with pytest.raises(InputError):
             setattr(untrained, name, bad)
     untrained.window_size = 7
     assert len(untrained.match(rgb, rgb)) == many  # the window refines, it does not select
-    untrained.window_size = 5
 
 
 def test_different_sizes_and_coordinates_in_image_pixels(untrained: Matcher) -> None:
@@ -80,7 +87,6 @@ def test_different_sizes_and_coordinates_in_image_pixels(untrained: Matcher) -> 
     assert result.keypoints0[:, 0].max() <= 320 and result.keypoints0[:, 1].max() <= 240
     # coarse cells of image 0 lie on the 8-px grid of the resized image, scaled back by 2
     assert np.allclose(result.coarse_keypoints0 % 16, 0)
-    untrained.resize_long_side = 320
 
 
 def test_missing_embedded_weights_or_file_is_clear(tmp_path, monkeypatch) -> None:
@@ -106,10 +112,8 @@ def test_own_checkpoint_round_trip_keeps_config(tmp_path, untrained: Matcher) ->
     loaded = Matcher.from_pretrained(path, match_threshold=0.0)
     assert loaded.config.border_rm == 1 and loaded.config.block_dims == preset("lite").block_dims
     rgb = image(seed=3)
+    untrained.border_rm = 1  # the saved config's value: the two must then match alike
     a, b = untrained.match(rgb, rgb), loaded.match(rgb, rgb)
-    untrained.border_rm = 1
-    a = untrained.match(rgb, rgb)
-    untrained.border_rm = 2
     np.testing.assert_allclose(a.keypoints1, b.keypoints1, atol=1e-5)
 
 

@@ -113,12 +113,18 @@ def test_matches_kornia(tmp_path, in_channels: int, temp_bug_fix: bool) -> None:
         out = ref({"image0": x0, "image1": x1})
         feats = matcher.model.encode(x0, x1)
         conf = matcher.model.score(feats).conf
+        streamed = matcher.model(x0, x1, match_threshold=THRESHOLD, border_rm=2)
+        dense = matcher.model(x0, x1, match_threshold=THRESHOLD, border_rm=2, dense_coarse=True)
     hook.remove()
     ref_k0, ref_k1 = out["keypoints0"].numpy(), out["keypoints1"].numpy()
     assert len(ref_k0) >= 3, f"kornia found only {len(ref_k0)} matches; the test needs more to mean anything"
     # the whole confidence matrix agrees, not only the few matches random weights give
     assert torch.allclose(conf, captured["conf_matrix"], atol=1e-5, rtol=1e-3)
+    # Matcher.match streams the coarse matching (no N x N matrix): it finds kornia's matches, and the
+    # dense path (training's) gives the very same ones
     assert compare(ours.keypoints0, ours.keypoints1, ref_k0, ref_k1) >= 0.99
+    assert compare(streamed.keypoints0.numpy(), streamed.keypoints1.numpy(), ref_k0, ref_k1) >= 0.99
+    assert torch.equal(streamed.i_ids, dense.i_ids) and torch.equal(streamed.j_ids, dense.j_ids)
     assert abs(len(ours) - len(ref_k0)) <= 0.01 * len(ref_k0) + 1
 
     # Random weights give few confident matches, so check the fine stage at 300 random cell pairs too.

@@ -23,24 +23,16 @@ from rosbags.rosbag2 import Writer
 
 from stfm_core import Matcher
 from stfm_core.data.sequence import StereoFrame, render_sequence
+from stfm_core.evaluation.trajectory import PoseAccuracy
 from stfm_core.geometry import se3_inverse
+from stfm_core.pose import UNOBSERVED_VARIANCE, magnitude_unknown
+from stfm_ros.bag_io import OUTPUT_BAG_VERSION, STORAGES, Topics, atomic_output, canonical_cdr
 from stfm_ros.bag_render import SAMPLE, START_S, camera_info_msg, write_frames
 from stfm_ros.conversions import msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
-from stfm_ros.pipeline import UNKNOWN_SCALE_VARIANCE, MatchingPipeline, PairMessages
-from stfm_ros.replay import (
-    OUTPUT_BAG_VERSION,
-    STORAGES,
-    PoseAccuracy,
-    ReplayOptions,
-    Topics,
-    atomic_output,
-    canonical_cdr,
-    main,
-    read_ground_truth,
-    ground_truth_T_0to1,
-    replay,
-    replay_config,
-)
+from stfm_ros.ground_truth import ground_truth_T_0to1, read_ground_truth
+from stfm_ros.messages import match_points
+from stfm_ros.pipeline import MatchingPipeline, PairMessages
+from stfm_ros.replay import ReplayOptions, main, replay, replay_config
 
 FRAMES, SIZE, FPS = 4, (160, 120), 2.0
 PARAMS = {"match_threshold": "0.0", "min_inliers": "5", "resize_long_side": "160"}
@@ -110,7 +102,8 @@ def direct_results(frames: list[StereoFrame], checkpoint: Path) -> list:
             image0=numpy_to_image(f.left, "rgb8", stamp_of(i), SAMPLE.frame_id[0]),
             image1=numpy_to_image(f.right, "rgb8", stamp_of(i), SAMPLE.frame_id[1]),
             camera_info0=camera_info_msg(f.K, w, h, stamp_of(i), SAMPLE.frame_id[0], 0.0),
-            camera_info1=camera_info_msg(f.K, w, h, stamp_of(i), SAMPLE.frame_id[1], -f.K[0, 0] * f.T_left_right[0, 3]))))
+            camera_info1=camera_info_msg(f.K, w, h, stamp_of(i), SAMPLE.frame_id[1],
+                                         -f.K[0, 0] * f.T_left_right[0, 3]))))
     return results
 
 
@@ -133,14 +126,14 @@ def test_round_trip_gives_the_pipelines_matches_and_poses(storage, frames, lite_
         assert cloud.header.frame_id == SAMPLE.frame_id[0]
         got = pointcloud2_to_structured(cloud)
         assert len(got) > 0 and got.dtype.names == ("x0", "y0", "x1", "y1", "confidence")
-        np.testing.assert_array_equal(got, result.matches)
+        np.testing.assert_array_equal(got, match_points(result))
     with_pose = [r for r in expected if r.pose is not None]
     assert len(with_pose) > 0 and len(written["/relative_pose"]) == len(with_pose)
     for (_, _, pose), result in zip(written["/relative_pose"], with_pose):
         R, t, covariance = msg_to_pose(pose)
         np.testing.assert_allclose(R, result.pose.T_1in0[:3, :3], atol=1e-12)
         np.testing.assert_allclose(t, result.pose.T_1in0[:3, 3], atol=1e-12)
-        assert covariance[0, 0] == UNKNOWN_SCALE_VARIANCE  # student: unit translation
+        assert magnitude_unknown(covariance, t)  # student: unit translation, magnitude unknown
     for topic in (*SAMPLE.image, *SAMPLE.camera_info):  # --copy-inputs: as recorded, at the same times
         assert [(ts, raw) for ts, raw, _ in written[topic]] == [(ts, raw) for ts, raw, _ in given[topic]]
     assert SAMPLE.depth[0] not in written  # not an input of a student replay
@@ -161,7 +154,7 @@ def test_teacher_replay_reads_16uc1_depth_and_gives_metric_poses(frames, lite_te
     poses = written["/relative_pose"]
     assert len(poses) >= 1
     for _, _, pose in poses:
-        assert msg_to_pose(pose)[2][0, 0] < UNKNOWN_SCALE_VARIANCE  # metres, not a unit direction
+        assert msg_to_pose(pose)[2][0, 0] < UNOBSERVED_VARIANCE  # metres, not a unit direction
 
 
 def test_sequence_mode_pairs_consecutive_frames_and_reports_auc(sqlite_bag, lite_checkpoint, tmp_path, capsys):
@@ -171,7 +164,7 @@ def test_sequence_mode_pairs_consecutive_frames_and_reports_auc(sqlite_bag, lite
                  *PARAM_ARGS, "-q"]) == 0
     summary = capsys.readouterr().out
     assert f"{FRAMES - 1} consecutive frames of image0 matched" in summary
-    assert f"pose AUC@5/10/20 = " in summary and f"over {FRAMES - 1} pairs" in summary
+    assert "pose AUC@5/10/20 = " in summary and f"over {FRAMES - 1} pairs" in summary
     written = read_topics(out)
     # A pair is stamped with its first frame (image0) and written when its second frame arrives.
     assert [stamp_to_ns(m.header.stamp) for _, _, m in written["/matches"]] == [stamp_of(i) for i in range(FRAMES - 1)]
@@ -221,9 +214,7 @@ def test_humble_bag_without_message_definitions_reads_with_the_distro_typestore(
 
 
 def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sqlite_bag, lite_checkpoint, tmp_path):
-    from rclpy.qos import QoSProfile
-
-    from stfm_ros.demo import OutputRecorder, compare_outputs, message_class, read_outputs
+    from stfm_ros.demo import compare_outputs, message_class, output_recorder, read_outputs
 
     namespace = f"/stfm_replay_test_{os.getpid()}"
     remaps = [a for role, topic in (("image0", SAMPLE.image[0]), ("image1", SAMPLE.image[1]),
@@ -233,23 +224,27 @@ def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sq
                   "-p", f"weights:={lite_checkpoint}", "-p", "qos:=reliable", "-p", "diagnostics_period:=0.2",
                   *(a for name, value in PARAMS.items() for a in ("-p", f"{name}:={value}"))],
                  env={**os.environ, "OMP_NUM_THREADS": "1"})
-    recorder = OutputRecorder(rclpy_context, namespace)
+    recorder = output_recorder(rclpy_context, namespace)
+    matches, poses = recorder.outputs["matches"], recorder.outputs["relative_pose"]
     try:
-        assert recorder.wait(lambda: recorder.diagnostics, timeout=30) is not None, node.log()
-        inputs = read_topics(sqlite_bag)
-        topics = (*SAMPLE.camera_info, *SAMPLE.image)
-        publishers = {t: recorder.node.create_publisher(message_class(m.__msgtype__), t, QoSProfile(depth=10))
-                      for t in topics for m in [inputs[t][0][2]]}
-        assert recorder.wait(lambda: all(p.get_subscription_count() for p in publishers.values()), 30), node.log()
-        for i in range(FRAMES):  # lock step: the node never has to drop a pair
-            for topic in SAMPLE.camera_info:
-                publishers[topic].publish(inputs[topic][i][1])
-            time.sleep(0.1)  # recorded 20 ms before the images; give the node's executor that head start
-            for topic in SAMPLE.image:
-                publishers[topic].publish(inputs[topic][i][1])
-            assert recorder.wait(lambda: stamp_of(i) in recorder.matches and stamp_of(i) in recorder.poses, 30), \
-                node.log()
-        node_outputs = (dict(recorder.matches), dict(recorder.poses))
+        try:
+            recorder.wait(lambda: recorder.diagnostics, "the node's first /diagnostics", 30)
+            inputs = read_topics(sqlite_bag)
+            topics = (*SAMPLE.camera_info, *SAMPLE.image)
+            publishers = {t: recorder.publisher(message_class(m.__msgtype__), t) for t in topics
+                          for m in [inputs[t][0][2]]}
+            recorder.wait(lambda: all(p.get_subscription_count() for p in publishers.values()), "the node's inputs", 30)
+            for i in range(FRAMES):  # lock step: the node never has to drop a pair
+                for topic in SAMPLE.camera_info:
+                    publishers[topic].publish(inputs[topic][i][1])
+                time.sleep(0.1)  # recorded 20 ms before the images; give the node's executor that head start
+                for topic in SAMPLE.image:
+                    publishers[topic].publish(inputs[topic][i][1])
+                recorder.wait(lambda i=i: stamp_of(i) in matches and stamp_of(i) in poses, f"the outputs of pair {i}",
+                              30)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; the node's log:\n{node.log()}") from None
+        node_outputs = (dict(matches), dict(poses))
     finally:
         recorder.close()
     assert node.stop() == 0, node.log()
@@ -266,7 +261,6 @@ def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sq
 
 def test_canonical_cdr_only_zeroes_padding(sqlite_bag):
     from rclpy.serialization import serialize_message
-
     from sensor_msgs.msg import PointCloud2, PointField
 
     cloud = PointCloud2(fields=[PointField(name="x0", offset=0, datatype=PointField.FLOAT32, count=1)],
@@ -349,7 +343,8 @@ def test_existing_output_is_kept_unless_overwrite(sqlite_bag, lite_checkpoint, t
     assert code == 2 and "exists already; pass --overwrite" in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
-    argv = [str(sqlite_bag), str(out), *STEREO_ARGS, "--weights", str(lite_checkpoint), *PARAM_ARGS, "-q", "--overwrite"]
+    argv = [str(sqlite_bag), str(out), *STEREO_ARGS, "--weights", str(lite_checkpoint), *PARAM_ARGS, "-q",
+            "--overwrite"]
     assert main(argv) == 0
     assert set(read_topics(out)) == {"/matches", "/relative_pose"}  # replaced by the replay's output
     assert sorted(p.name for p in out.iterdir()) == ["metadata.yaml", "out.db3"] and no_staging_left(tmp_path)

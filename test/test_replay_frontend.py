@@ -25,11 +25,13 @@ from stfm_core.errors import InputError
 from stfm_core.frontend import FrontEndConfig
 from stfm_core.frontend.motion import backproject, project
 from stfm_core.geometry import se3_inverse
+from stfm_core.matchers import MATCHER_NAMES
+from stfm_ros.bag_io import OUTPUT_BAG_VERSION, OUTPUT_TYPESTORE, ReplayError, Topics, canonical_cdr
 from stfm_ros.bag_render import camera_info_msg, depth_image, pose_stamped_msg
 from stfm_ros.conversions import msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
-from stfm_ros.parameters import FRONTEND_PARAMETERS, FRONTEND_PREFIX, SPECS
-from stfm_ros.replay import (OUTPUT_BAG_VERSION, OUTPUT_TYPESTORE, ReplayOptions, Topics, canonical_cdr, main, replay,
-                             replay_config)
+from stfm_ros.frames import R_BODY_OPTICAL
+from stfm_ros.parameters import FRONTEND_PARAMETERS, FRONTEND_PREFIX, RGB_MATCHER_NAMES, SPECS
+from stfm_ros.replay import ReplayOptions, main, replay, replay_config
 
 SEED, FRAMES, SIZE, FPS = 7, 8, (320, 240), 10.0  # seed 7: texture enough for SIFT at 320x240
 BLANK_AFTER, BLANKS = 4, 2  # uniform frames after frame 4: nothing to match, tracking is LOST
@@ -190,7 +192,7 @@ def test_metric_replay_writes_tracks_odometry_and_keyframe_poses(inputs, bag, tm
     assert len(errors) > 500 and np.median(errors) < 1.0 and np.percentile(errors, 95) < 3.0
 
     odometry = [m for _, m in written["/odometry"]]
-    assert all(m.header.frame_id == "odom" and m.child_frame_id == FRAME_ID for m in odometry)
+    assert all(m.header.frame_id == "stfm_odom" and m.child_frame_id == FRAME_ID for m in odometry)
     assert [stamp_to_ns(m.header.stamp) for m in odometry] == [f.stamp_ns for f in inputs]
     first = inputs[0].T_world_camera
     for f, m in zip(inputs, odometry):
@@ -199,15 +201,15 @@ def test_metric_replay_writes_tracks_odometry_and_keyframe_poses(inputs, bag, tm
         if f.T_world_camera is None:
             assert np.all(np.diag(covariance) >= 1e6)  # LOST: the pose is held and unknown
             continue
-        gt = se3_inverse(first) @ f.T_world_camera
-        assert np.linalg.norm([p.x - gt[0, 3], p.y - gt[1, 3], p.z - gt[2, 3]]) < 0.01
+        gt = R_BODY_OPTICAL @ (se3_inverse(first) @ f.T_world_camera)[:3, 3]  # odom: REP 103 axes
+        assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.01
         assert np.all(np.diag(covariance)[:3] < 1e-3)
     keyframe_poses = [m for _, m in written["/keyframe_pose"]]
-    assert all(m.header.frame_id == FRAME_ID for m in keyframe_poses)
+    assert all(m.header.frame_id == "stfm_keyframe" for m in keyframe_poses)
     # Frame 1 is tracked against frame 0, the first keyframe and the world: both poses agree.
     R, t, _ = msg_to_pose(keyframe_poses[1])
     p = odometry[1].pose.pose.position
-    np.testing.assert_allclose(t, [p.x, p.y, p.z], atol=1e-12)
+    np.testing.assert_allclose(R_BODY_OPTICAL @ t, [p.x, p.y, p.z], atol=1e-12)
 
 
 def test_without_depth_the_trajectory_is_scale_free_and_sim3_aligned(bag, tmp_path, capsys):
@@ -251,14 +253,16 @@ def test_bad_frames_in_a_bag_are_skipped_and_counted(inputs, tmp_path):
         "\n".join(summary.lines())
 
 
-def test_sift_weights_match_pairs_too(bag, tmp_path, capsys):
-    """weights `sift` outside the front end: consecutive frames through the pair pipeline."""
+@pytest.mark.parametrize("weights, median_matches", [("sift", 100), ("orb", 50)])  # ORB finds 85 here
+def test_classical_weights_match_pairs_too(weights, median_matches, bag, tmp_path, capsys):
+    """weights `sift` / `orb` (names of stfm_core.matchers) outside the front end: consecutive
+    frames through the pair pipeline."""
     out = tmp_path / "out"
-    assert main([str(bag), str(out), "--sequence", "--weights", "sift", "--image0", TOPICS["image"],
+    assert main([str(bag), str(out), "--sequence", "--weights", weights, "--image0", TOPICS["image"],
                  "--camera-info0", TOPICS["camera_info"], "-q"]) == 0
     assert "consecutive frames of image0 matched" in capsys.readouterr().out
     clouds = [pointcloud2_to_structured(m) for _, m in read_topics(out)["/matches"]]
-    assert len(clouds) == FRAMES + BLANKS - 1 and np.median([len(c) for c in clouds]) > 100
+    assert len(clouds) == FRAMES + BLANKS - 1 and np.median([len(c) for c in clouds]) > median_matches
 
 
 # ---------------------------------------------------------------------------------------- arguments
@@ -282,6 +286,8 @@ def run(argv: list[str], capsys) -> tuple[int, str]:
     ([*REPLAY_ARGS, "-p", "frontend_same_point_px=5.0"], ["same_point_px must not exceed carry_radius_px"]),
     ([*REPLAY_ARGS, "--threads", "-1"], ["threads must be in 0..256"]),
     ([*REPLAY_ARGS, "-p", "frontend_depth=true"], ["does not apply to a replay"]),
+    ([a if a != "sift" else "superglue" for a in REPLAY_ARGS],
+     ["weights file not found: superglue", "nor is it a matcher name", ", ".join(MATCHER_NAMES)]),
 ])
 def test_bad_arguments_give_one_error_and_exit_2(args, words, bag, tmp_path, capsys):
     code, err = run([str(bag), str(tmp_path / "out"), *args], capsys)
@@ -304,6 +310,12 @@ def test_a_teacher_checkpoint_cannot_run_the_front_end(bag, lite_teacher_checkpo
 
 
 # --------------------------------------------------------------------------------------- parameters
+
+
+@pytest.mark.parametrize("weights", RGB_MATCHER_NAMES)
+def test_an_rgb_matcher_cannot_run_teacher_mode(weights):
+    with pytest.raises(ReplayError, match=f"weights `{weights}` matches RGB images only; mode teacher"):
+        replay_config("teacher", weights)
 
 
 def test_frontend_parameters_mirror_frontend_config():

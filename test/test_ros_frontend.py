@@ -11,31 +11,38 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import threading
 import time
 from typing import Any, Callable, Iterator, Optional, TypeVar
 
 import numpy as np
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from conftest import matcher_node_process
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.parameter_client import AsyncParameterClient
-from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from test_replay_frontend import (
+    FRAME_ID,
+    FRONTEND_PARAMS,
+    TOPICS,
+    FrameInput,
+    frame_messages,
+    read_topics,
+    render_frames,
+    sequence_inputs,
+    track_id_errors,
+    write_bag,
+)
+from tf2_msgs.msg import TFMessage
 
-from conftest import matcher_node_process, wait_on
+from stfm_core.geometry import quaternion_to_rotation
+from stfm_ros.bag_io import Topics, canonical_cdr
 from stfm_ros.bag_render import depth_image
 from stfm_ros.conversions import ns_to_stamp, pointcloud2_to_structured, stamp_to_ns
-from stfm_ros.messages import diagnostic_values
+from stfm_ros.frontend_node import TF_QOS
+from stfm_ros.peer import NodePeer
 from stfm_ros.problems import ProblemKind
-from stfm_ros.replay import ReplayOptions, Topics, canonical_cdr, replay, replay_config
-from test_replay_frontend import (FRAME_ID, FRONTEND_PARAMS, TOPICS, FrameInput, frame_messages, read_topics,
-                                  render_frames, sequence_inputs, track_id_errors, write_bag)
+from stfm_ros.replay import ReplayOptions, replay, replay_config
 
 T = TypeVar("T")
 TIMEOUT = 30.0  # generous: two shared cores, a background training run
@@ -50,59 +57,31 @@ NODE_ARGS = ["-p", "mode:=frontend", "-p", "weights:=sift", "-p", "frontend_dept
              "-r", "image:=cam/image_raw", "-r", "camera_info:=cam/camera_info", "-r", "depth:=cam/depth"]
 
 
-class FrontEndPeer:
-    """The other end of the node: publishes frames, records its outputs (CDR bytes by stamp) and
-    /diagnostics, sets parameters."""
+class FrontEndPeer(NodePeer):
+    """The other end of the node (stfm_ros.peer.NodePeer): publishes frames, records its outputs
+    (CDR bytes by stamp), /tf and /diagnostics, sets parameters; every wait times out after TIMEOUT."""
 
     def __init__(self, context: Any, namespace: str) -> None:
-        self.namespace = namespace
-        self.node = rclpy.create_node("stfm_frontend_peer", namespace=namespace, context=context)
-        qos = QoSProfile(depth=50)
-        self.pubs = {key: self.node.create_publisher(cls, f"cam/{TOPICS[key].split('/')[-1]}", qos)
-                     for key, cls in INPUTS.items()}
-        self._cond = threading.Condition()
-        self.outputs: dict[str, dict[int, bytes]] = {name: {} for name in OUTPUTS}
-        self.diagnostics: Optional[dict[str, str]] = None
-        self.diagnostics_seen = 0
-        for name, cls in OUTPUTS.items():
-            self.node.create_subscription(cls, name, lambda raw, n=name, c=cls: self._on_output(n, c, raw), qos,
-                                          raw=True)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos)
-        self.params = AsyncParameterClient(self.node, f"{namespace}/matcher_node")
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spinner.start()
+        super().__init__(context, namespace, OUTPUTS, node_name="stfm_frontend_peer")
+        self.pubs = {key: self.publisher(cls, f"cam/{TOPICS[key].split('/')[-1]}") for key, cls in INPUTS.items()}
+        self.tf: dict[tuple[int, str], Any] = {}  # (stamp, child frame) -> TransformStamped on /tf
+        self.node.create_subscription(TFMessage, "/tf", self._on_tf, TF_QOS)
 
-    def _on_output(self, name: str, cls: type, raw: bytes) -> None:
-        stamp = stamp_to_ns(deserialize_message(raw, cls).header.stamp)
-        with self._cond:
-            self.outputs[name][stamp] = raw
-            self._cond.notify_all()
-
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        values = diagnostic_values(msg, f"{self.namespace}/matcher_node: matching")
-        if values is not None:
-            with self._cond:
-                self.diagnostics, self.diagnostics_seen = values, self.diagnostics_seen + 1
-                self._cond.notify_all()
+    def _on_tf(self, msg: TFMessage) -> None:
+        with self.cond:
+            for transform in msg.transforms:
+                if transform.header.frame_id == "test_odom":  # this node's (other tests may run beside)
+                    self.tf[(stamp_to_ns(transform.header.stamp), transform.child_frame_id)] = transform
+            self.cond.notify_all()
 
     def wait(self, predicate: Callable[[], Optional[T]], what: str, timeout: float = TIMEOUT) -> T:
-        """predicate() once it is neither None nor False (re-checked on every message and every 0.1 s)."""
-        return wait_on(self._cond, predicate, what, timeout)
+        return super().wait(predicate, what, timeout)
 
-    def fresh_diagnostics(self) -> dict[str, str]:
-        """A diagnostics message published after this call."""
-        seen = self.diagnostics_seen
-        self.wait(lambda: self.diagnostics_seen >= seen + 2, "two fresh /diagnostics messages")
-        assert self.diagnostics is not None
-        return self.diagnostics
+    def fresh_diagnostics(self) -> dict[str, str]:  # type: ignore[override]
+        return super().fresh_diagnostics(TIMEOUT)
 
-    def count(self, key: str) -> int:
-        return int(self.diagnostics[key]) if self.diagnostics else 0
-
-    def wait_count_above(self, key: str, before: int) -> int:
-        return self.wait(lambda: self.count(key) if self.count(key) > before else None, f"{key} > {before}")
+    def wait_count_above(self, key: str, before: int) -> int:  # type: ignore[override]
+        return super().wait_count_above(key, before, TIMEOUT)
 
     def publish(self, messages: dict[str, Any]) -> int:
         """camera_info first (its own topic: give it a head start, as bag_render records it), then
@@ -117,19 +96,8 @@ class FrontEndPeer:
         return self.wait(lambda: {n: self.outputs[n][stamp] for n in OUTPUTS}
                          if all(stamp in self.outputs[n] for n in OUTPUTS) else None, f"the outputs of {stamp}")
 
-    def forget_outputs(self) -> None:
-        with self._cond:
-            for store in self.outputs.values():
-                store.clear()
-
-    def set(self, **values: Any) -> list[Any]:
-        future = self.params.set_parameters([Parameter(name, value=v) for name, v in values.items()])
-        self.wait(future.done, f"set_parameters {values}")
-        return list(future.result().results)
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5)
-        self.node.destroy_node()
+    def set(self, **values: Any) -> list[Any]:  # type: ignore[override]
+        return super().set(TIMEOUT, **values)
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +167,8 @@ def test_sequence_gives_tracks_odometry_and_lost_then_equals_the_replay(frontend
     odometry = [deserialize_message(r["odometry"], Odometry) for r in received]
     assert {(m.header.frame_id, m.child_frame_id) for m in odometry} == {("test_odom", FRAME_ID)}
     keyframe_pose = deserialize_message(received[1]["keyframe_pose"], PoseWithCovarianceStamped)
-    assert keyframe_pose.header.frame_id == FRAME_ID
+    assert keyframe_pose.header.frame_id == "stfm_keyframe"
+    check_tf(peer, odometry, [deserialize_message(r["keyframe_pose"], PoseWithCovarianceStamped) for r in received])
 
     # The replay of a bag of the same messages writes the same bytes (CDR padding zeroed).
     bag = write_bag(tmp_path / "bag", inputs)
@@ -216,6 +185,31 @@ def test_sequence_gives_tracks_odometry_and_lost_then_equals_the_replay(frontend
         assert len(replayed) == len(live) == len(inputs)
         different = [i for i, (a, b) in enumerate(zip(live, replayed)) if a != b]
         assert not different, f"{name} differs at frames {different}"
+
+
+def pose_matrix(translation: Any, rotation: Any) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation([rotation.x, rotation.y, rotation.z, rotation.w])
+    T[:3, 3] = [translation.x, translation.y, translation.z]
+    return T
+
+
+def check_tf(peer: FrontEndPeer, odometry: list[Odometry], keyframe_poses: list[PoseWithCovarianceStamped]) -> None:
+    """/tf holds, per frame, odom -> camera equal to odometry and odom -> keyframe, consistent with
+    keyframe_pose (T_odom_camera = T_odom_keyframe T_keyframe_camera); odom has REP-103 axes: the
+    camera's optical z (forward) starts along odom's x."""
+    for odom, keyframe_pose in zip(odometry, keyframe_poses):
+        stamp = stamp_to_ns(odom.header.stamp)
+        to_camera = peer.wait(lambda s=stamp: peer.tf.get((s, FRAME_ID)), f"/tf test_odom -> {FRAME_ID} at {stamp}")
+        to_keyframe = peer.wait(lambda s=stamp: peer.tf.get((s, "stfm_keyframe")), f"/tf -> stfm_keyframe at {stamp}")
+        T_odom_camera = pose_matrix(to_camera.transform.translation, to_camera.transform.rotation)
+        pose = odom.pose.pose
+        assert np.allclose(T_odom_camera, pose_matrix(pose.position, pose.orientation), atol=1e-9)
+        T_odom_keyframe = pose_matrix(to_keyframe.transform.translation, to_keyframe.transform.rotation)
+        kf = keyframe_pose.pose.pose
+        assert np.allclose(T_odom_keyframe @ pose_matrix(kf.position, kf.orientation), T_odom_camera, atol=1e-6)
+    first = pose_matrix(odometry[0].pose.pose.position, odometry[0].pose.pose.orientation)
+    assert np.allclose(first[:3, :3] @ [0, 0, 1], [1, 0, 0]) and np.allclose(first[:3, :3] @ [0, 1, 0], [0, 0, -1])
 
 
 def test_parameters_change_at_run_time_and_invalid_ones_are_rejected(frontend_node, inputs, stamps):
@@ -293,6 +287,7 @@ def test_time_going_back_restarts_the_front_end(frontend_node, inputs):
 @pytest.mark.parametrize("param, words", [
     ("frontend_min_matches:=2", "frontend_min_matches"),  # out of the declared range: ROS refuses it
     ("frontend_same_point_px:=9.0", "same_point_px must not exceed carry_radius_px"),  # FrontEndConfig's rule
+    ("weights:=superglue", "nor is it a matcher name: student, teacher, sift, orb"),  # the later -p wins
 ])
 def test_a_bad_frontend_parameter_at_start_exits_with_a_message(param, words):
     result = subprocess.run([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-p", "mode:=frontend",

@@ -8,25 +8,21 @@ from __future__ import annotations
 
 import contextlib
 import os
-import threading
 from typing import Any, Callable, Iterator, Optional, TypeVar
 
 import numpy as np
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from conftest import matcher_node_process
+from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile
-from rcl_interfaces.msg import Parameter as ParameterMsg
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from conftest import matcher_node_process, wait_on
 from stfm_core.geometry import angle_between_deg, rotation_angle_deg, se3_inverse
-from stfm_ros.conversions import msg_to_pose, ns_to_stamp, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
-from stfm_ros.pipeline import UNKNOWN_SCALE_VARIANCE
+from stfm_core.pose import magnitude_unknown
+from stfm_ros.conversions import msg_to_pose, ns_to_stamp, numpy_to_image, pointcloud2_to_structured
+from stfm_ros.peer import NodePeer
 from stfm_ros.problems import ProblemKind
 
 T = TypeVar("T")
@@ -36,73 +32,54 @@ TIMEOUT = 30.0  # generous: two shared cores, a background training run
 QUEUE = 3  # sync_queue_size of the test nodes
 
 
-class Peer:
-    """The other end of the node: publishes inputs, collects outputs, sets parameters."""
+class Peer(NodePeer):
+    """The other end of the node (stfm_ros.peer.NodePeer): publishes inputs, collects outputs
+    (decoded on access), sets parameters; every wait times out after TIMEOUT."""
 
     def __init__(self, context: Any, namespace: str) -> None:
-        self.namespace = namespace
-        self.node = rclpy.create_node("stfm_test_peer", namespace=namespace, context=context)
-        qos = QoSProfile(depth=50)  # reliable: the node's best-effort inputs receive it
-        self.image_pubs = {name: self.node.create_publisher(Image, name, qos)
-                           for name in ("image0", "image1", "depth0", "depth1")}
-        self.info_pubs = [self.node.create_publisher(CameraInfo, f"camera_info{i}", qos) for i in (0, 1)]
-        self._cond = threading.Condition()
-        self.matches: dict[int, np.ndarray] = {}
-        self.match_frames: dict[int, str] = {}
-        self.poses: dict[int, PoseWithCovarianceStamped] = {}
-        self.diagnostics: Optional[dict[str, str]] = None
-        self.level, self.summary = b"", ""
-        self.diagnostics_seen = 0
-        self.node.create_subscription(PointCloud2, "matches", self._on_matches, QoSProfile(depth=50))
-        self.node.create_subscription(PoseWithCovarianceStamped, "relative_pose", self._on_pose, QoSProfile(depth=50))
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, QoSProfile(depth=50))
-        self.params = AsyncParameterClient(self.node, f"{namespace}/matcher_node")
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spinner.start()
+        super().__init__(context, namespace, {"matches": PointCloud2, "relative_pose": PoseWithCovarianceStamped},
+                         node_name="stfm_test_peer")
+        self.image_pubs = {name: self.publisher(Image, name) for name in ("image0", "image1", "depth0", "depth1")}
+        self.info_pubs = [self.publisher(CameraInfo, f"camera_info{i}") for i in (0, 1)]
 
     # -- collecting ----------------------------------------------------------------------------------
-    def _on_matches(self, msg: PointCloud2) -> None:
-        with self._cond:
-            self.matches[stamp_to_ns(msg.header.stamp)] = pointcloud2_to_structured(msg)
-            self.match_frames[stamp_to_ns(msg.header.stamp)] = msg.header.frame_id
-            self._cond.notify_all()
+    @property
+    def matches(self) -> dict[int, np.ndarray]:
+        """stamp -> the matches cloud as a structured array."""
+        return {stamp: pointcloud2_to_structured(deserialize_message(raw, PointCloud2))
+                for stamp, raw in list(self.outputs["matches"].items())}
 
-    def _on_pose(self, msg: PoseWithCovarianceStamped) -> None:
-        with self._cond:
-            self.poses[stamp_to_ns(msg.header.stamp)] = msg
-            self._cond.notify_all()
+    @property
+    def match_frames(self) -> dict[int, str]:
+        return {stamp: deserialize_message(raw, PointCloud2).header.frame_id
+                for stamp, raw in list(self.outputs["matches"].items())}
 
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name == f"{self.namespace}/matcher_node: matching":
-                with self._cond:
-                    self.diagnostics = {kv.key: kv.value for kv in status.values}
-                    self.level, self.summary = status.level, status.message
-                    self.diagnostics_seen += 1
-                    self._cond.notify_all()
+    @property
+    def poses(self) -> dict[int, PoseWithCovarianceStamped]:
+        return {stamp: deserialize_message(raw, PoseWithCovarianceStamped)
+                for stamp, raw in list(self.outputs["relative_pose"].items())}
+
+    @property
+    def level(self) -> bytes:
+        return b"" if self.status is None else self.status.level
+
+    @property
+    def summary(self) -> str:
+        return "" if self.status is None else self.status.message
 
     def wait(self, predicate: Callable[[], Optional[T]], what: str, timeout: float = TIMEOUT) -> T:
-        """predicate() once it is neither None nor False (re-checked on every message and every 0.1 s)."""
-        return wait_on(self._cond, predicate, what, timeout)
+        return super().wait(predicate, what, timeout)
 
-    def count(self, kind: ProblemKind) -> int:
-        return int(self.diagnostics[f"problem.{kind.value}"]) if self.diagnostics else 0
+    def count(self, key: ProblemKind | str) -> int:  # type: ignore[override]
+        """A figure of the latest diagnostics; a ProblemKind: its problem.<kind> count."""
+        return super().count(f"problem.{key.value}" if isinstance(key, ProblemKind) else key)
 
-    def wait_count_above(self, key: str, before: int) -> int:
-        def above() -> Optional[int]:
-            value = int(self.diagnostics[key]) if self.diagnostics else before
-            return value if value > before else None
-
-        return self.wait(above, f"{key} > {before} on /diagnostics")
+    def wait_count_above(self, key: str, before: int) -> int:  # type: ignore[override]
+        return super().wait_count_above(key, before, TIMEOUT)
 
     def next_diagnostics(self) -> dict[str, str]:
         """A diagnostics message published after this call (so it reflects what happened before it)."""
-        seen = self.diagnostics_seen
-        self.wait(lambda: self.diagnostics_seen >= seen + 2, "two fresh /diagnostics messages")
-        assert self.diagnostics is not None
-        return self.diagnostics
+        return self.fresh_diagnostics(TIMEOUT)
 
     # -- publishing ----------------------------------------------------------------------------------
     def wait_connected(self, streams: tuple[str, ...]) -> None:
@@ -131,19 +108,11 @@ class Peer:
             self.image_pubs[name].publish(msg)
         return stamp_ns
 
-    def set(self, **values: Any) -> list[Any]:
-        future = self.params.set_parameters([Parameter(name, value=v) for name, v in values.items()])
-        self.wait(future.done, f"set_parameters {values}")
-        return list(future.result().results)
+    def set(self, **values: Any) -> list[Any]:  # type: ignore[override]
+        return super().set(TIMEOUT, **values)
 
-    def get(self, name: str) -> Any:
-        future = self.params.get_parameters([name])
-        self.wait(future.done, f"get_parameters {name}")
-        return Parameter.from_parameter_msg(ParameterMsg(name=name, value=future.result().values[0])).value
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5)
-        self.node.destroy_node()
+    def get(self, name: str) -> Any:  # type: ignore[override]
+        return super().get(name, TIMEOUT)
 
 
 def textured_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -215,7 +184,7 @@ def test_higher_threshold_gives_fewer_matches_on_the_next_pair(student):
     for threshold in (0.0, 0.3):
         assert peer.set(match_threshold=threshold)[0].successful
         stamp = peer.publish(rgb_images(image0, image1))
-        counts.append(len(peer.wait(lambda: peer.matches.get(stamp), f"matches at threshold {threshold}")))
+        counts.append(len(peer.wait(lambda s=stamp: peer.matches.get(s), f"matches at threshold {threshold}")))
     assert counts[1] < counts[0], counts
     assert peer.set(match_threshold=0.0)[0].successful
 
@@ -278,7 +247,9 @@ def test_failed_reload_keeps_the_model_and_is_counted(student, tmp_path):
     before = peer.count(ProblemKind.MODEL_LOAD_FAILED)
     assert peer.set(weights=str(garbage))[0].successful  # the file exists; reading it happens later
     peer.wait_count_above(f"problem.{ProblemKind.MODEL_LOAD_FAILED.value}", before)
-    assert peer.diagnostics["model"] == model and "not_a_checkpoint.pt" in peer.diagnostics["last_error"]
+    assert peer.diagnostics["model"] == model
+    # Said in the log (last_error on /diagnostics may already hold a later pair's problem).
+    peer.wait(lambda: "not_a_checkpoint.pt" in process.log(), "the failed reload in the node's log")
     stamp = peer.publish(rgb_images(*textured_pair()))
     peer.wait(lambda: peer.matches.get(stamp) is not None, "matches from the kept model")
 
@@ -425,4 +396,4 @@ def test_rendered_pair_with_known_pose(spawn, rclpy_context, rendered_pair, embe
     T_1in0 = se3_inverse(pair.T_0to1)
     assert rotation_angle_deg(R_1in0.T @ T_1in0[:3, :3]) <= stated_pose_error.rotation_deg
     assert angle_between_deg(t_1in0, T_1in0[:3, 3]) <= stated_pose_error.translation_direction_deg
-    assert np.isclose(np.linalg.norm(t_1in0), 1.0) and covariance[0, 0] == UNKNOWN_SCALE_VARIANCE
+    assert np.isclose(np.linalg.norm(t_1in0), 1.0) and magnitude_unknown(covariance, t_1in0)

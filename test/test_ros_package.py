@@ -25,7 +25,7 @@ from stfm_ros.messages import diagnostic_values
 from stfm_ros.parameters import PARAMETERS
 
 REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = ("matcher_node", "stfm", "stfm-replay", "replay")
+EXECUTABLES = ("matcher_node", "stfm", "stfm-replay")
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +116,24 @@ def test_bad_parameter_at_start_exits_with_a_message():
     result = subprocess.run([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-p", "mode:=stereo"],
                             cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "mode must be one of student, teacher" in result.stderr
+
+
+@pytest.mark.parametrize("ros_args, words", [
+    # the README's own example, with its literal "..."
+    (["-r", "image0:=/left/image_raw", "-r", "image1:=/right/image_raw", "..."], "unknown ROS argument '...'"),
+    (["-p", "match_threshold=0.5"], "'match_threshold=0.5': a parameter is written NAME:=VALUE"),
+    (["-p", "match_treshold:=0.5"], "has no parameter 'match_treshold'"),  # a typo would be ignored by ROS
+    (["-p"], "-p needs a value"),
+    (["--params-file", "no/such/params.yaml"], "no such file"),
+    (["-r", "image0:=..."], "Couldn't parse remap rule: '-r image0:=...'"),  # rcl's own reason
+    (["--log-level", "loud"], "Couldn't parse log level"),
+])
+def test_malformed_ros_arguments_give_the_reason_and_the_usage(ros_args, words):
+    result = subprocess.run([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", *ros_args],
+                            cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert words in result.stderr and "usage: matcher_node" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
 
 
 def test_config_file_holds_the_declared_defaults():

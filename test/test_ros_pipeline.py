@@ -8,18 +8,26 @@ import numpy as np
 import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticStatus
+from sensor_msgs.msg import CameraInfo
 
 from stfm_core import Matcher
 from stfm_core.errors import InputError
 from stfm_core.geometry import angle_between_deg, relative_pose_error, rotation_angle_deg, se3_inverse
-from stfm_ros.conversions import match_dtype, msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
-from stfm_ros.messages import debug_image_msg, diagnostic_values, diagnostics_msg, matches_msg, relative_pose_msg
+from stfm_core.pose import magnitude_unknown
+from stfm_core.settings import DEFAULTS, SETTINGS, MatchSettings
+from stfm_ros.conversions import msg_to_pose, numpy_to_image, pointcloud2_to_structured, stamp_to_ns
+from stfm_ros.messages import (
+    debug_image_msg,
+    diagnostic_values,
+    diagnostics_msg,
+    match_points,
+    matches_msg,
+    relative_pose_msg,
+)
 from stfm_ros.monitor import Monitor, PairStats
-from stfm_ros.parameters import SPECS, node_config
+from stfm_ros.parameters import PARAMETERS, SPECS, node_config, params_yaml
 from stfm_ros.pipeline import (
-    UNKNOWN_SCALE_VARIANCE,
     DecodedPair,
-    MatchedPair,
     MatchingPipeline,
     PairMessages,
     PairResult,
@@ -28,10 +36,9 @@ from stfm_ros.pipeline import (
     estimate_pose,
 )
 from stfm_ros.problems import InputProblem, ProblemKind, ProblemLog
-from sensor_msgs.msg import CameraInfo
 
 STAMP = 1_700_000_000_123_456_789
-SMALL = PipelineSettings(match_threshold=0.0, resize_long_side=160, min_inliers=5)
+SMALL = PipelineSettings(MatchSettings(match_threshold=0.0, resize_long_side=160), min_inliers=5)
 
 
 def untrained(**overrides) -> Matcher:
@@ -71,13 +78,17 @@ def messages(pair, depth: bool = False, K: bool = True, **replace) -> PairMessag
 def test_student_pair_to_records_and_messages(student, rendered_pair):
     result = student.process(messages(rendered_pair))
     assert result.stamp_ns == STAMP and result.frame_id == "cam0"
-    assert result.matches.dtype.names == ("x0", "y0", "x1", "y1", "confidence") and len(result.matches) > 0
+    assert result.num_matches > 0 and result.keypoints0.shape == result.keypoints1.shape == (result.num_matches, 2)
     assert result.timings.match_s > 0 and result.timings.total_s >= result.timings.match_s
+    points = match_points(result)
+    assert points.dtype.names == ("x0", "y0", "x1", "y1", "confidence")
+    np.testing.assert_array_equal(np.stack([points["x1"], points["y1"]], 1), result.keypoints1)
+    np.testing.assert_array_equal(points["confidence"], result.confidence)
     cloud = matches_msg(result)
     assert stamp_to_ns(cloud.header.stamp) == STAMP and cloud.header.frame_id == "cam0"
     decoded = pointcloud2_to_structured(cloud)
-    for name in result.matches.dtype.names:
-        np.testing.assert_array_equal(decoded[name], result.matches[name])
+    for name in points.dtype.names:
+        np.testing.assert_array_equal(decoded[name], points[name])
     debug = debug_image_msg(result)
     assert (debug.height, debug.width, debug.encoding) == (240, 640, "rgb8")
     if result.pose is None:  # random weights: a pose is luck; the reason must then be said
@@ -88,15 +99,15 @@ def test_student_pair_to_records_and_messages(student, rendered_pair):
 def test_settings_reach_the_matcher_on_the_next_pair(rendered_pair):
     pipeline = MatchingPipeline(untrained(), SMALL)
     inputs = messages(rendered_pair)
-    loose = len(pipeline.process(inputs).matches)
-    pipeline.settings = PipelineSettings(match_threshold=0.0, resize_long_side=160, max_matches=3)
-    assert len(pipeline.process(inputs).matches) == min(3, loose)
+    loose = pipeline.process(inputs).num_matches
+    pipeline.settings = PipelineSettings(MatchSettings(match_threshold=0.0, resize_long_side=160, max_matches=3))
+    assert pipeline.process(inputs).num_matches == min(3, loose)
     assert pipeline.matcher.max_matches == 3
 
 
 def test_without_camera_info_matches_come_without_pose(student, rendered_pair):
     result = student.process(messages(rendered_pair, K=False))
-    assert len(result.matches) > 0 and result.pose is None
+    assert result.num_matches > 0 and result.pose is None
     assert "camera_info0 and camera_info1" in result.pose_skipped_reason
     assert [p.kind for p in result.problems] == [ProblemKind.CAMERA_INFO_MISSING]
 
@@ -105,12 +116,12 @@ def test_images_of_different_sizes_are_matched(student, rendered_pair):
     half = numpy_to_image(np.ascontiguousarray(rendered_pair.image1[::2, ::2]), "rgb8")
     result = student.process(messages(rendered_pair, image1=half))
     assert ProblemKind.IMAGE_SIZE_MISMATCH in [p.kind for p in result.problems]
-    assert np.all(result.matches["x1"] < 160) and np.all(result.matches["y1"] < 120)
+    assert np.all(result.keypoints1[:, 0] < 160) and np.all(result.keypoints1[:, 1] < 120)
 
 
 def test_teacher_needs_depth_of_the_right_size(teacher, rendered_pair):
     result = teacher.process(messages(rendered_pair, depth=True))
-    assert result.matches.dtype.names[-1] == "depth0" and np.all(result.matches["depth0"] > 0)
+    assert match_points(result).dtype.names[-1] == "depth0" and np.all(result.depth0 > 0)
     with pytest.raises(InputProblem) as missing:
         teacher.process(messages(rendered_pair))
     assert missing.value.kind is ProblemKind.DEPTH_MISSING
@@ -125,7 +136,7 @@ def test_nonfinite_depth_is_a_notice(teacher, rendered_pair):
     depth[:50] = np.nan
     result = teacher.process(messages(rendered_pair, depth=True, depth0=numpy_to_image(depth, "32FC1")))
     assert ProblemKind.DEPTH_NONFINITE in [p.kind for p in result.problems]
-    assert np.all(result.matches["depth0"][result.matches["y0"] < 49.5] == 0)
+    assert np.all(result.depth0[result.keypoints0[:, 1] < 49.5] == 0)
 
 
 def test_bad_image_raises_with_its_name(student, rendered_pair):
@@ -168,11 +179,12 @@ def test_pose_stage_and_published_convention(rendered_pair, metric):
         assert pose.covariance[0, 0] < 1e-3
     else:
         assert np.isclose(np.linalg.norm(pose.relative.t), 1.0)
-        assert pose.covariance[0, 0] == UNKNOWN_SCALE_VARIANCE
-    assert 0 < pose.covariance[3, 3] < 1e-4
+        assert magnitude_unknown(pose.covariance, pose.T_1in0[:3, 3])  # magnitude unknown, direction known
+    assert 0 < pose.covariance[3, 3] < 1e-3  # < 1.8 deg: the student's calibrated error (stfm_core.pose)
 
-    matched = MatchedPair(decoded, np.zeros(0, match_dtype(with_depth=metric)), decode_s=0.0, match_s=0.0)
-    result = PairResult(matched, pose, None, pose.relative.inliers, [], Timings())
+    none = np.zeros((0, 2), np.float32)
+    result = PairResult(STAMP, "cam0", decoded, none, none, np.zeros(0, np.float32), None, Timings(), pose=pose,
+                        inliers=pose.relative.inliers)
     R_1in0, t_1in0, covariance = msg_to_pose(relative_pose_msg(result))
     T_1in0 = se3_inverse(rendered_pair.T_0to1)
     assert rotation_angle_deg(R_1in0.T @ T_1in0[:3, :3]) < 2.0
@@ -233,13 +245,42 @@ def test_diagnostics_message_carries_figures_and_level():
 def test_parameter_table_validation():
     defaults = {name: spec.default for name, spec in SPECS.items()}
     config = node_config(defaults)
-    assert config.pipeline == PipelineSettings(match_threshold=0.2, window_size=5, border_rm=2, max_matches=None,
-                                               resize_long_side=320, ransac_threshold_px=1.0,
-                                               ransac_confidence=0.99999, min_inliers=15)
+    assert config.pipeline == PipelineSettings(DEFAULTS, ransac_threshold_px=1.0, ransac_confidence=0.99999,
+                                               min_inliers=15)
     for name, value, words in (("window_size", 4, "odd"), ("qos", "fast", "qos must be one of"),
-                               ("resize_long_side", 40, "resize_long_side")):
+                               ("resize_long_side", 40, "resize_long_side must be in 64..2048"),
+                               ("precision", "fp16", "precision must be one of")):
         with pytest.raises(InputError, match=words):
             node_config({**defaults, name: value})
+    # One rule for an int given for a float parameter, wherever it comes from: taken as that float.
+    ints = node_config({**defaults, "match_threshold": 1, "ransac_threshold_px": 2}).pipeline
+    assert ints.match.match_threshold == 1.0 and ints.ransac_threshold_px == 2.0
+    assert SPECS["match_threshold"].check("1") == 1.0 and SPECS["ransac_threshold_px"].check(2) == 2.0
+    assert SPECS["match_threshold"].descriptor().dynamic_typing and not SPECS["window_size"].descriptor().dynamic_typing
+    # 0 stands for None where a ROS parameter cannot be None
+    zero = node_config({**defaults, "max_matches": 0, "resize_long_side": 0}).pipeline.match
+    assert zero.max_matches is None and zero.resize_long_side is None
+
+
+def test_match_parameters_are_made_from_the_settings():
+    for name, setting in SETTINGS.items():
+        spec, default = SPECS[name], getattr(DEFAULTS, name)
+        assert spec.default == (setting.none_as if default is None else default), name
+        assert spec.description.startswith(setting.doc), name
+        if spec.int_range is not None:
+            assert spec.int_range == (setting.none_as if setting.optional else setting.low, setting.high, setting.step)
+        elif spec.float_range is not None:
+            assert spec.float_range == (setting.low, setting.high)
+        else:
+            assert spec.choices == setting.choices
+    assert [s.name for s in PARAMETERS if s.name in SETTINGS] == list(SETTINGS)
+
+
+def test_config_file_is_what_the_table_writes():
+    """config/matcher.yaml is generated: `python -m stfm_ros.parameters > config/matcher.yaml`."""
+    from pathlib import Path
+
+    assert (Path(__file__).resolve().parents[1] / "config" / "matcher.yaml").read_text() == params_yaml()
 
 
 def test_embedded_student_recovers_the_rendered_pose(rendered_pair, embedded_student, stated_pose_error):

@@ -141,10 +141,13 @@ def one_way(
 
 def expected_gt(
     scene: PlaneScene, shape0_c: tuple[int, int], shape1_c: tuple[int, int],
-    px0: np.ndarray = np.ones(2), px1: np.ndarray = np.ones(2),
+    px0: Optional[np.ndarray] = None, px1: Optional[np.ndarray] = None,
     mask0: Optional[np.ndarray] = None, mask1: Optional[np.ndarray] = None,
 ) -> np.ndarray:
-    """(L, S) GT matrix from the homography: mutual nearest cells, both hops inside, unpadded."""
+    """(L, S) GT matrix from the homography: mutual nearest cells, both hops inside, unpadded.
+    px0 / px1: (2,) original pixels per resized pixel (default 1: no resize)."""
+    px0 = np.ones(2) if px0 is None else px0
+    px1 = np.ones(2) if px1 is None else px1
     H = scene.homography()
     near1, ok0 = one_way(grid(shape0_c, px0), H, scene.size1, shape1_c, px1, mask1)
     near0, ok1 = one_way(grid(shape1_c, px1), np.linalg.inv(H), scene.size0, shape0_c, px0, mask0)
@@ -159,7 +162,8 @@ def expected_gt(
     return gt
 
 
-def batch_of(scenes: list[PlaneScene], depth0: Optional[list[np.ndarray]] = None, depth1: Optional[list[np.ndarray]] = None):
+def batch_of(scenes: list[PlaneScene], depth0: Optional[list[np.ndarray]] = None,
+             depth1: Optional[list[np.ndarray]] = None):
     """Stack scenes into the float32 tensors the trainer passes."""
     f32 = lambda arrays: torch.from_numpy(np.stack(arrays)).float()  # noqa: E731
     return dict(

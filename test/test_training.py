@@ -72,9 +72,56 @@ def test_photo_planes_mix(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     for i in range(2):
         cv2.imwrite(str(tmp_path / f"p{i}.png"), (rng.random((120, 160, 3)) * 255).astype(np.uint8))
-    ds = SeedDataset(160, 120, str(tmp_path), photo_fraction=0.5)
+    ds = SeedDataset([(160, 120)], str(tmp_path), photo_fraction=0.5)
     names = [ds[i].name for i in range(12)]
     assert any(n.startswith("photo-plane") for n in names) and not all(n.startswith("photo-plane") for n in names)
+
+
+def test_fine_tune_starts_from_init_weights_on_mix_v2(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)
+    source = Trainer(TrainConfig(out_dir=str(tmp_path / "source"), max_steps=1, **unimodal))
+    source.run()
+    init = str(tmp_path / "source" / "model.pt")
+    tuned = Trainer(TrainConfig(out_dir=str(tmp_path / "tuned"), max_steps=1, init_checkpoint=init, data_mix="v2",
+                                **unimodal))
+    for k, v in params(source.net.state_dict()).items():
+        assert torch.equal(tuned.net.state_dict()[k], v), k
+    tuned.run()
+    meta = read_file(tmp_path / "tuned" / "model.pt")["meta"]
+    assert meta["init"] == init and meta["data_mix"] == "v2" and meta["variant"] == "unimodal"
+    assert any(not torch.equal(tuned.net.state_dict()[k], v) for k, v in params(source.net.state_dict()).items())
+
+
+def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:
+    from stfm_core.matcher import Matcher
+    from stfm_core.training.promote import promote
+    torch.set_num_threads(1)
+    unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "a"), max_steps=1, **unimodal)).run()
+    dest = tmp_path / "embedded.pt"
+    promote(tmp_path / "a" / "model.pt", dest)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "b"), max_steps=1, init_checkpoint=str(dest), **unimodal)).run()
+    Trainer(TrainConfig(out_dir=str(tmp_path / "c"), max_steps=2, init_checkpoint=str(tmp_path / "b" / "model.pt"),
+                        **unimodal)).run()
+    meta = promote(tmp_path / "c" / "model.pt", dest)
+    assert meta["cumulative"]["stages"] == 3 and meta["cumulative"]["steps"] == 4
+    assert meta["cumulative"]["pairs_seen"] == 4 and len(meta["history"]) == 2
+    saved = read_file(dest)
+    assert saved["meta"]["cumulative"] == meta["cumulative"]
+    matcher = Matcher.from_pretrained(dest)
+    c = read_file(tmp_path / "c" / "model.pt")["model"]
+    for k, v in matcher.model.state_dict().items():
+        assert torch.equal(v, c[k]), k
+
+
+def test_mix_v2_draws_the_new_families() -> None:
+    mixed = SeedDataset([(96, 72), (128, 96)], None, mix="v2", batch_size=2)
+    pairs = [mixed[i] for i in range(12)]
+    assert any(p.name.startswith("street") for p in pairs) and any(p.name.startswith("synthetic") for p in pairs)
+    assert [p.image0.shape[1] for p in pairs] == [96, 96, 128, 128] * 3, "one size per micro-batch, cycling"
+    names = [SeedDataset([(96, 72)], None)[i].name for i in range(3)]
+    assert names == [f"synthetic_{sample_seed(i)}" for i in range(3)]
 
 
 DDP_SCRIPT = textwrap.dedent("""

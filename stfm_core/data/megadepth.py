@@ -31,9 +31,10 @@ import torch
 import torch.utils.data
 
 from stfm_core.data.sample import RGBDPair
-from stfm_core.data.scannet import read_rgb, resize_image, scale_intrinsics
+from stfm_core.data.scannet import resize_image, scale_intrinsics
 from stfm_core.errors import InputError
 from stfm_core.geometry import se3_inverse
+from stfm_core.image_io import read_rgb
 
 SCENE_INFO_KEYS = ("image_paths", "depth_paths", "intrinsics", "poses", "pair_infos")
 DepthArray = TypeVar("DepthArray", np.ndarray, torch.Tensor)
@@ -56,7 +57,7 @@ def minmax_normalise_pair(depth0: DepthArray, depth1: DepthArray) -> tuple[Depth
         return (depth0 - lo) / span, (depth1 - lo) / span
     lo = min(float(depth0.min()), float(depth1.min()))
     hi = max(float(depth0.max()), float(depth1.max()))
-    span = max(hi - lo, np.finfo(np.float32).tiny)
+    span = max(hi - lo, float(np.finfo(np.float32).tiny))
     return ((depth0 - lo) / span).astype(np.float32), ((depth1 - lo) / span).astype(np.float32)
 
 

@@ -11,7 +11,7 @@ the original image file: ``original_xy = xy * scale``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
-from typing import Callable, Optional, Sequence, Union
+from typing import Any, Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -96,7 +96,8 @@ class PairBatch:
         return self.image0.shape[0]
 
     def _map_tensors(self, fn: Callable[[Tensor], Tensor]) -> "PairBatch":
-        changes = {f.name: fn(getattr(self, f.name)) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        changes: dict[str, Any] = {f.name: fn(getattr(self, f.name)) for f in fields(self)
+                                   if isinstance(getattr(self, f.name), Tensor)}
         return replace(self, **changes)
 
     def to(self, device: Union[str, torch.device], non_blocking: bool = False) -> "PairBatch":

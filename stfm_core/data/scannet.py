@@ -25,6 +25,7 @@ import torch.utils.data
 from stfm_core.data.sample import RGBDPair
 from stfm_core.errors import InputError
 from stfm_core.geometry import se3_inverse
+from stfm_core.image_io import read_rgb
 
 SCANNET_SIZE = (640, 480)  # (W, H) of ScanNet depth maps, and of the images LoFTR feeds
 
@@ -85,13 +86,6 @@ def read_depth_mm(path: Path) -> np.ndarray:
     if depth.dtype != np.uint16 or depth.ndim != 2:
         raise InputError(f"{path}: depth must be a 16-bit single-channel PNG, got {depth.dtype} {depth.shape}")
     return depth.astype(np.float32) * np.float32(1e-3)
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(f"cannot read image {path}")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Short synthetic stereo RGB-D sequences: one static scene, a camera moving smoothly through it.
 
 Made for replaying through the matcher (the bag-replay task writes them into a rosbag). Uses the
-pair generator's scenes, cameras and sensor models (``synthetic.py``); only the trajectory is new.
+pair generator's scenes, cameras and sensor models (``synthetic*.py``); only the trajectory is new.
 """
 from __future__ import annotations
 
@@ -13,17 +13,14 @@ from typing import Optional
 import numpy as np
 
 from stfm_core.data.synthetic import (
-    PinholeView,
-    Scene,
-    SyntheticConfig,
     SyntheticScenes,
-    cast_rays,
     look_at,
-    sample_exposure,
     sample_intrinsics,
     sample_look_target,
     worth_matching,
 )
+from stfm_core.data.synthetic_render import cast_rays, sample_exposure
+from stfm_core.data.synthetic_scene import PinholeView, Scene, SyntheticConfig
 
 
 @dataclass(frozen=True)

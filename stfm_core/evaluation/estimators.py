@@ -19,7 +19,8 @@ class Estimator(Protocol):
 
     name: str
 
-    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> Optional[RelativePose]:
+    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
+                      K1: np.ndarray) -> Optional[RelativePose]:
         """Pose with unit t (X1 = R X0 + t) or None."""
         ...
 
@@ -43,7 +44,8 @@ class OpenCVEstimator:
     fundamental_thresh_px: float = 1.0
     name: str = "opencv"
 
-    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> Optional[RelativePose]:
+    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
+                      K1: np.ndarray) -> Optional[RelativePose]:
         return estimate_relative_pose(kpts0, kpts1, K0, K1, self.pose_thresh_px, self.pose_confidence)
 
     def homography(self, kpts0: np.ndarray, kpts1: np.ndarray) -> Optional[np.ndarray]:
@@ -81,7 +83,8 @@ class PoseLibEstimator:
     def _camera(K: np.ndarray) -> dict:
         return {"model": "PINHOLE", "width": 0, "height": 0, "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
 
-    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> Optional[RelativePose]:
+    def relative_pose(self, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
+                      K1: np.ndarray) -> Optional[RelativePose]:
         import poselib
 
         if len(kpts0) < 5:
@@ -93,7 +96,8 @@ class PoseLibEstimator:
         if inliers.sum() < 5:
             return None
         t = np.asarray(pose.t, np.float64)
-        return RelativePose(R=np.asarray(pose.R, np.float64), t=t / max(np.linalg.norm(t), 1e-12), inliers=inliers)
+        return RelativePose(R=np.asarray(pose.R, np.float64), t=t / max(float(np.linalg.norm(t)), 1e-12),
+                            inliers=inliers)
 
     def homography(self, kpts0: np.ndarray, kpts1: np.ndarray) -> Optional[np.ndarray]:
         import poselib

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Optional, Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
+from stfm_core.drawing import match_canvas
+from stfm_core.errors import import_optional
+from stfm_core.evaluation.protocols import recall_curve
+
+# matplotlib is an extra (.[eval]): the node's lean install leaves it out
+import_optional("matplotlib", "pip install .[eval]", "the evaluation's figures").use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from stfm_core.evaluation.protocols import recall_curve  # noqa: E402
 
 MAX_DRAWN_MATCHES = 400
 
@@ -35,28 +37,26 @@ def draw_matches(
     title: str,
     path: Path,
     error_name: str = "error",
+    colors: Optional[np.ndarray] = None,
 ) -> Path:
-    """Side-by-side pair with match lines coloured by ``errors`` (N,) against ``threshold``.
+    """Side-by-side pair (stfm_core.drawing.match_canvas) with match lines coloured by ``errors``
+    (N,) against ``threshold`` (error_colormap), or by ``colors`` (N, 3) uint8 RGB where given,
+    saved as a titled figure at ``path``.
 
     At most MAX_DRAWN_MATCHES lines (an evenly spaced subset) are drawn; the title carries the
     share of all matches under the threshold.
     """
-    h0, w0 = image0.shape[:2]
-    h1, w1 = image1.shape[:2]
-    canvas = np.full((max(h0, h1), w0 + w1, 3), 255, np.uint8)
-    canvas[:h0, :w0] = image0 if image0.ndim == 3 else image0[..., None]
-    canvas[:h1, w0:] = image1 if image1.ndim == 3 else image1[..., None]
+    keep = np.unique(np.linspace(0, len(kpts0) - 1, min(len(kpts0), MAX_DRAWN_MATCHES)).astype(int))
+    if colors is None:
+        colors = np.round(255 * error_colormap(errors[keep], threshold)).astype(np.uint8) if len(keep) else \
+            np.zeros((0, 3), np.uint8)
+    else:
+        colors = np.asarray(colors, np.uint8)[keep]
+    canvas = match_canvas(image0, image1, np.asarray(kpts0)[keep], np.asarray(kpts1)[keep], colors)
     fig, ax = plt.subplots(figsize=(12, 12 * canvas.shape[0] / canvas.shape[1] + 0.6), dpi=100)
     ax.imshow(canvas)
     ax.set_axis_off()
     good = float(np.mean(errors < threshold)) if len(errors) else 0.0
-    if len(kpts0):
-        keep = np.unique(np.linspace(0, len(kpts0) - 1, min(len(kpts0), MAX_DRAWN_MATCHES)).astype(int))
-        colors = error_colormap(errors[keep], threshold)
-        for (x0, y0), (x1, y1), color in zip(kpts0[keep], kpts1[keep], colors):
-            ax.plot([x0, x1 + w0], [y0, y1], color=color, linewidth=0.7, alpha=0.8)
-        ax.scatter(kpts0[keep, 0], kpts0[keep, 1], c=colors, s=2)
-        ax.scatter(kpts1[keep, 0] + w0, kpts1[keep, 1], c=colors, s=2)
     ax.set_title(f"{title}\n{len(kpts0)} matches, {100 * good:.1f}% with {error_name} < {threshold:g}", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -276,7 +276,8 @@ class CorrespondenceProtocol:
         F_gt, _ = cv2.findFundamentalMat(gt.points0, gt.points1, cv2.FM_8POINT)
         if F_gt is None or len(matches) == 0:
             return np.full(len(matches), np.inf), WXBS_DRAW_THRESHOLD_PX, "epipolar error [px]"
-        return epipolar_distance_px(matches.kpts0, matches.kpts1, F_gt[:3]), WXBS_DRAW_THRESHOLD_PX, "epipolar error [px] (F of GT corrs)"
+        return (epipolar_distance_px(matches.kpts0, matches.kpts1, F_gt[:3]), WXBS_DRAW_THRESHOLD_PX,
+                "epipolar error [px] (F of GT corrs)")
 
     def curve_errors(self, results: Sequence[CorrespondencePairResult]) -> list[float]:
         return [r.median_gt_error for r in results]

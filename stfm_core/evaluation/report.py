@@ -29,7 +29,8 @@ COLUMNS: dict[str, list[tuple[str, str, int]]] = {
     ],
 }
 COMMON_COLUMNS = [("matches", "#matches", 0), ("time_ms", "ms/pair", 0), ("failures", "fail", 0)]
-HEADLINE = {"pose": ("auc@5", "auc@10", "auc@20"), "homography": ("auc@3", "auc@5", "auc@10"), "correspondence": ("maa@10",)}
+HEADLINE = {"pose": ("auc@5", "auc@10", "auc@20"), "homography": ("auc@3", "auc@5", "auc@10"),
+            "correspondence": ("maa@10",)}
 HEADLINE_NAME = {"pose": "pose AUC@5/10/20°", "homography": "H AUC@3/5/10px", "correspondence": "mAA@10px"}
 NOTES = {
     "pose": "AUC of max(R, t) angular error (essential matrix, RANSAC 0.5 px / mean focal, conf 0.99999); "
@@ -56,14 +57,17 @@ def markdown(outcomes: Sequence[DatasetOutcome], command: str) -> str:
     methods: list[str] = []
     for o in outcomes:
         methods += [m for m in o.outcomes if m not in methods]
-    lines = ["# stfm evaluation", "", f"Command: `{command}`", "", "## Overview", ""]
+    lines = ["# stfm evaluation", "", f"Command: `{command}`", "", "## Overview", "",
+             "Headline metrics per data set and method, in brackets the mean time per pair (the method's "
+             "call on the images as loaded, on this machine).", ""]
     lines += ["| data set | pairs | metric | " + " | ".join(methods) + " |", "|---|---|---|" + "---|" * len(methods)]
     for o in outcomes:
         summary = o.summary()
         cells = []
         for m in methods:
             if m in summary:
-                cells.append(" / ".join(_fmt(summary[m][k], 1) for k in HEADLINE[o.task]))
+                cells.append(" / ".join(_fmt(summary[m][k], 1) for k in HEADLINE[o.task])
+                             + f" ({_fmt(summary[m]['time_ms'], 0)} ms)")
             else:
                 cells.append("skipped" if m in o.outcomes else "–")
         lines.append(f"| {o.dataset} | {o.num_pairs} | {HEADLINE_NAME[o.task]} | " + " | ".join(cells) + " |")

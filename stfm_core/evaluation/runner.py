@@ -83,18 +83,14 @@ def _safe_name(text: str) -> str:
 
 
 def run_matcher(method: Method, pair: EvalPair) -> Matches:
-    """Call the method on the pair and time it; shapes are checked so a broken method is named."""
+    """Match the pair with the method (depth given only to a method that needs it) and time the call."""
+    depth0, depth1 = (pair.depth0, pair.depth1) if method.needs_depth else (None, None)
     start = time.perf_counter()
-    kpts0, kpts1, confidence = method.match(pair.image0, pair.image1, pair.depth0, pair.depth1)
+    result = method.matcher.match(pair.image0, pair.image1, depth0, depth1)
     elapsed = time.perf_counter() - start
-    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
-    kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
-    confidence = np.asarray(confidence, np.float64).reshape(-1)
-    if not len(kpts0) == len(kpts1) == len(confidence):
-        raise ValueError(
-            f"method {method.name} returned {len(kpts0)} / {len(kpts1)} keypoints and {len(confidence)} confidences"
-        )
-    return Matches(kpts0, kpts1, confidence, elapsed)
+    return Matches(np.asarray(result.keypoints0, np.float64).reshape(-1, 2),
+                   np.asarray(result.keypoints1, np.float64).reshape(-1, 2),
+                   np.asarray(result.confidence, np.float64).reshape(-1), elapsed)
 
 
 def run_dataset(

@@ -4,7 +4,7 @@
 depth=None)`) and returns a `FrameResult` per frame: the tracked keypoints with persistent ids
 (pixel and normalised coordinates, confidence), the pose relative to the current keyframe with a
 `TrackingStatus` and a 6x6 covariance, and the accumulated odometry. The matcher is
-`stfm_core.Matcher` or anything with its ``match`` method, e.g. `SiftMatcher`. For a ROS
+any `stfm_core.matchers.PairMatcher`: `stfm_core.Matcher`, `SiftMatcher`, a peer of `load_matcher`. For a ROS
 PoseWithCovariance (covariance about the parent's axes) use `covariance_in_parent_axes`.
 
 Plugging it into a back-end loop (landmark observations for a factor graph, plus keyframe
@@ -27,9 +27,9 @@ between-factors):
 
 from stfm_core.frontend.config import FrontEndConfig
 from stfm_core.frontend.frontend import FrontEnd
-from stfm_core.frontend.motion import covariance_in_parent_axes
-from stfm_core.frontend.sift import SiftMatcher
-from stfm_core.frontend.types import UNOBSERVED_VARIANCE, FrameResult, MatchLike, PairMatcher, Tracks, TrackingStatus
+from stfm_core.frontend.motion import covariance_in_parent_axes, published_covariance
+from stfm_core.frontend.types import UNOBSERVED_VARIANCE, FrameResult, TrackingStatus, Tracks
+from stfm_core.matchers import PairMatcher, SiftMatcher  # the matcher protocol and the baseline, re-exported
 
 __all__ = ["FrontEnd", "FrontEndConfig", "FrameResult", "Tracks", "TrackingStatus", "SiftMatcher", "PairMatcher",
-           "MatchLike", "UNOBSERVED_VARIANCE", "covariance_in_parent_axes"]
+           "UNOBSERVED_VARIANCE", "covariance_in_parent_axes", "published_covariance"]

@@ -8,6 +8,7 @@ from typing import Optional
 
 import numpy as np
 
+from stfm_core.camera import CameraModel
 from stfm_core.errors import InputError
 from stfm_core.frontend.anchors import AnchorSet
 from stfm_core.frontend.config import FrontEndConfig
@@ -19,20 +20,23 @@ from stfm_core.frontend.motion import (
     transfer_offsets,
     triangulate,
 )
-from stfm_core.frontend.types import UNOBSERVED_VARIANCE, FrameResult, PairMatcher, Tracks, TrackingStatus
+from stfm_core.frontend.types import UNOBSERVED_VARIANCE, FrameResult, TrackingStatus, Tracks
 from stfm_core.geometry import first_occurrences, normalize_keypoints, se3_inverse
+from stfm_core.matchers import PairMatcher
 from stfm_core.preprocess import check_depth, check_image
 
 
 @dataclass(frozen=True)
 class _Frame:
-    """One input frame as checked: image (H, W, 3) uint8, K (3, 3), depth (H, W) float32 or None."""
+    """One input frame as checked: image (H, W, 3) uint8, K (3, 3) of the undistorted pixels,
+    depth (H, W) float32 or None (registered to the raw image), camera: raw <-> undistorted."""
 
     index: int
     stamp: float
     image: np.ndarray
     K: np.ndarray
     depth: Optional[np.ndarray]
+    camera: CameraModel
 
 
 @dataclass
@@ -57,11 +61,14 @@ class _Keyframe:
 
 @dataclass(frozen=True)
 class _Matches:
-    """Keyframe->frame matches without duplicates, by ascending confidence: (N, 2), (N, 2), (N,)."""
+    """Keyframe->frame matches without duplicates, by ascending confidence: kpts0, kpts1 (N, 2)
+    undistorted pixels (all geometry uses these), confidence (N,), raw0 (N, 2) the keyframe's raw
+    pixels (where its depth image is sampled)."""
 
     kpts0: np.ndarray
     kpts1: np.ndarray
     confidence: np.ndarray
+    raw0: np.ndarray
 
     def __len__(self) -> int:
         return len(self.confidence)
@@ -126,12 +133,14 @@ class FrontEnd:
         self._previous = Tracks.empty()
         self._previous_stamp = -math.inf
 
-    def process(self, image: np.ndarray, stamp: float, K: np.ndarray,
+    def process(self, image: np.ndarray, stamp: float, K: np.ndarray | CameraModel,
                 depth: Optional[np.ndarray] = None) -> FrameResult:
         """Track one frame.
 
-        image: uint8 (H, W) gray or (H, W, 3) RGB, undistorted; stamp: seconds, increasing;
-        K: (3, 3) pinhole intrinsics of this image; depth: optional (H, W) float metres registered
+        image: uint8 (H, W) gray or (H, W, 3) RGB; stamp: seconds, increasing; K: (3, 3) pinhole
+        intrinsics of an undistorted image, or a `stfm_core.camera.CameraModel` of a distorted one
+        (the matches are undistorted before any geometry; ``Tracks.pixels`` stay raw pixels,
+        ``Tracks.normalized`` are undistorted); depth: optional (H, W) float metres registered
         to the image (0 / NaN = invalid). Depth decides the scale of a segment at its first
         keyframe; later frames of a scale-free segment have their depth ignored.
         Raises InputError on bad input (the state is then unchanged).
@@ -147,10 +156,12 @@ class FrontEnd:
         return result
 
     # -- input ---------------------------------------------------------------------------------
-    def _check(self, image: np.ndarray, stamp: float, K: np.ndarray, depth: Optional[np.ndarray]) -> _Frame:
+    def _check(self, image: np.ndarray, stamp: float, K: np.ndarray | CameraModel,
+               depth: Optional[np.ndarray]) -> _Frame:
         image = check_image(image, "image")
         depth = check_depth(depth, image, "depth")
-        K = _check_intrinsics(K)
+        camera = K if isinstance(K, CameraModel) else CameraModel.pinhole(_check_intrinsics(K))
+        K = _check_intrinsics(camera.K)
         try:
             stamp = float(stamp)
         except (TypeError, ValueError):
@@ -160,7 +171,7 @@ class FrontEnd:
         if stamp <= self._last_stamp:
             raise InputError(f"stamp {stamp:.9f} is not after the previous frame's {self._last_stamp:.9f}; "
                              "call reset() to start a new sequence")
-        return _Frame(self._next_index, stamp, image, K, depth)
+        return _Frame(self._next_index, stamp, image, K, depth, camera)
 
     def _match(self, keyframe: _Keyframe, frame: _Frame) -> _Matches:
         result = self.matcher.match(keyframe.frame.image, frame.image, keyframe.frame.depth, frame.depth)
@@ -176,7 +187,9 @@ class FrontEnd:
         order = np.argsort(-confidence, kind="stable")
         kpts0, kpts1, confidence = kpts0[order], kpts1[order], confidence[order]
         keep = first_occurrences(kpts0) & first_occurrences(kpts1)
-        return _Matches(kpts0[keep][::-1], kpts1[keep][::-1], confidence[keep][::-1])
+        raw0, raw1 = kpts0[keep][::-1], kpts1[keep][::-1]
+        return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence[keep][::-1],
+                        raw0)
 
     # -- tracking ------------------------------------------------------------------------------
     def _estimate(self, keyframe: _Keyframe, frame: _Frame,
@@ -184,7 +197,7 @@ class FrontEnd:
         """Anchor index (N,) of each match, keyframe depth (N,) at its keypoint, and the motion."""
         cfg = self.config
         found = keyframe.anchors.lookup(matches.kpts0, cfg.same_point_px, cfg.carry_radius_px)
-        depth0 = sample_depth(keyframe.depth, matches.kpts0)
+        depth0 = sample_depth(keyframe.depth, matches.raw0)
         carried = np.isnan(depth0) & (found >= 0)
         depth0[carried] = keyframe.anchors.depth[found[carried]]
         if len(matches) < cfg.min_matches:
@@ -252,16 +265,18 @@ class FrontEnd:
         # Where each track's own point lies: a carried track is observed through a nearby keypoint.
         points0 = kpts0 + seen.offset
         pixels1 = kpts1 + transfer_offsets(seen.offset, kpts0, R, K0, frame.K)
-        depth_points0 = sample_depth(keyframe.depth, points0)
+        raw_points0 = keyframe.frame.camera.distort(points0)
+        raw_pixels1 = frame.camera.distort(pixels1)
+        depth_points0 = sample_depth(keyframe.depth, raw_points0)
         depth_points0 = np.where(np.isnan(depth_points0), seen.depth, depth_points0)
         T_keyframe_camera = se3_inverse(motion.T_0to1)
         self._pose = keyframe.T_world @ T_keyframe_camera
         world_covariance = compose_covariance(T_keyframe_camera, keyframe.covariance, motion.covariance)
         tracks = Tracks(
-            ids=seen.ids, pixels=pixels1.astype(np.float32), normalized=normalize_keypoints(pixels1, frame.K),
-            confidence=matches.confidence[inl].astype(np.float32), keyframe_pixels=points0.astype(np.float32),
+            ids=seen.ids, pixels=raw_pixels1.astype(np.float32), normalized=normalize_keypoints(pixels1, frame.K),
+            confidence=matches.confidence[inl].astype(np.float32), keyframe_pixels=raw_points0.astype(np.float32),
             depth=(backproject(points0, depth_points0, K0) @ R.T + t)[:, 2].astype(np.float32),
-            velocity=self._velocity(seen.ids, pixels1, frame.stamp), age=seen.age)
+            velocity=self._velocity(seen.ids, raw_pixels1, frame.stamp), age=seen.age)
         promote = self._should_promote(keyframe, motion)
         if promote:
             self._keyframe = self._promote(frame, points0, pixels1, tracks, depth_points0, motion, K0, world_covariance)

@@ -18,18 +18,24 @@ from stfm_core.frontend.config import FrontEndConfig
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
 from stfm_core.geometry import (
     estimate_pose_pnp,
-    estimate_relative_pose,
     make_se3,
     normalize_keypoints,
     rotation_angle_deg,
     skew,
     symmetric_epipolar_distance,
 )
+from stfm_core.pose import (
+    covariance_in_parent_axes,
+    essential_pose,
+    mark_magnitude_unknown,
+    reprojection_covariance,
+    rotation_covariance,
+)
 
-# chi-square with 2 degrees of freedom has median 2 ln 2: median(|r|^2) / MEDIAN_CHI2_2 estimates
-# the per-axis pixel variance robustly (outliers left by RANSAC barely move a median).
-MEDIAN_CHI2_2 = 2.0 * np.log(2.0)
-MIN_PIXEL_STD = 0.25  # px; floor on the noise estimate (exact synthetic matches would give 0)
+__all__ = ["MotionEstimate", "estimate_motion", "covariance_in_parent_axes", "published_covariance",
+           "compose_covariance", "adjoint",
+           "backproject", "project", "triangulate", "transfer_offsets", "fit_rotation", "rotation_parallax"]
+
 MAX_ROTATION_DISAGREEMENT_DEG = 5.0
 
 
@@ -149,63 +155,6 @@ def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray, K0: np
     return X0
 
 
-def _projection_jacobian(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(M, 2, 3) derivative of the pixel projection at camera points (M, 3)."""
-    x, y, z = points.T
-    fx, fy = K[0, 0], K[1, 1]
-    J = np.zeros((len(points), 2, 3))
-    J[:, 0, 0] = fx / z
-    J[:, 0, 2] = -fx * x / z**2
-    J[:, 1, 1] = fy / z
-    J[:, 1, 2] = -fy * y / z**2
-    return J
-
-
-def _pixel_variance(residuals: np.ndarray) -> float:
-    variance = float(np.median(np.sum(residuals**2, axis=1)) / MEDIAN_CHI2_2) if len(residuals) else 0.0
-    return max(variance, MIN_PIXEL_STD**2)
-
-
-def _inverse_information(information: np.ndarray) -> np.ndarray:
-    try:
-        covariance = np.linalg.inv(information)
-    except np.linalg.LinAlgError:
-        return np.diag(np.full(len(information), UNOBSERVED_VARIANCE))
-    covariance = 0.5 * (covariance + covariance.T)
-    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) <= 0):
-        return np.diag(np.full(len(information), UNOBSERVED_VARIANCE))
-    return np.minimum(covariance, UNOBSERVED_VARIANCE)
-
-
-def pose_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """(6, 6) Gauss-Newton covariance of the frame pose from reprojections.
-
-    points1: (M, 3) the matched points in frame coordinates, as the estimated pose puts them;
-    pixels1: (M, 2) their observed pixels. With ``T_kc = T_hat @ exp(xi)`` the points move as
-    ``X1 = exp(-xi) X1_hat``, i.e. ``dX1/d(trans) = -I`` and ``dX1/d(rot) = [X1]x``. The points
-    are taken as exact, so keyframe-depth noise is not part of the result.
-    """
-    if len(points1) < 3:
-        return np.diag(np.full(6, UNOBSERVED_VARIANCE))
-    J = _projection_jacobian(points1, K1) @ np.concatenate(
-        [np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), np.stack([skew(p) for p in points1])], axis=2)
-    variance = _pixel_variance(project(points1, K1) - pixels1)
-    information = np.einsum("mki,mkj->ij", J, J) / variance
-    return _inverse_information(information)
-
-
-def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """(6, 6) covariance of a rotation-only pose: rays1 (M, 3) the matched directions in frame
-    coordinates, pixels1 (M, 2). Translation variance is ``UNOBSERVED_VARIANCE``."""
-    covariance = np.diag(np.full(6, UNOBSERVED_VARIANCE))
-    if len(rays1) < 2:
-        return covariance
-    J = _projection_jacobian(rays1, K1) @ np.stack([skew(p) for p in rays1])
-    variance = _pixel_variance(project(rays1, K1) - pixels1)
-    covariance[3:, 3:] = _inverse_information(np.einsum("mki,mkj->ij", J, J) / variance)
-    return covariance
-
-
 def adjoint(T: np.ndarray) -> np.ndarray:
     """(6, 6) adjoint of a (4, 4) rigid transform for ``xi = (translation, rotation)``:
     ``T exp(xi) T^-1 = exp(adjoint(T) @ xi)``."""
@@ -227,18 +176,16 @@ def compose_covariance(T_keyframe_camera: np.ndarray, world_keyframe: np.ndarray
     return np.clip(0.5 * (covariance + covariance.T), -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
 
 
-def covariance_in_parent_axes(T_parent_child: np.ndarray, covariance: np.ndarray) -> np.ndarray:
-    """(6, 6) covariance of (position, rotation vector) in the parent frame's axes, the way ROS
-    reads PoseWithCovariance, from a right-perturbation covariance of ``T_parent_child``.
-
-    With ``T exp(xi)`` the position moves by ``R @ xi[:3]`` and the rotation by ``R @ xi[3:]``
-    about parent axes, so the map is ``blockdiag(R, R)``.
-    """
-    R = np.asarray(T_parent_child, np.float64)[:3, :3]
-    J = np.zeros((6, 6))
-    J[:3, :3] = R
-    J[3:, 3:] = R
-    return J @ covariance @ J.T
+def published_covariance(T_parent_child: np.ndarray, covariance: np.ndarray, metric_scale: bool) -> np.ndarray:
+    """The (6, 6) covariance of a front-end pose as ROS messages carry it: about the parent's axes
+    (`covariance_in_parent_axes`) and, for a scale-free segment (``metric_scale`` False), with
+    UNOBSERVED_VARIANCE added along the position (`stfm_core.pose.mark_magnitude_unknown`):
+    the trajectory's shape is measured, its size in metres is not. Test with
+    `stfm_core.pose.magnitude_unknown(covariance, position)`."""
+    published = covariance_in_parent_axes(T_parent_child, covariance)
+    if metric_scale:
+        return published
+    return mark_magnitude_unknown(published, np.asarray(T_parent_child, np.float64)[:3, 3])
 
 
 def _sparse_depth(kpts0: np.ndarray, depth0: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -290,19 +237,24 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
             points1 = backproject(kpts0[has_depth], depth0[has_depth], K0) @ pose.R.T + pose.t
             return MotionEstimate(
                 status=_inlier_status(int(inliers.sum()), config), T_0to1=pose.T_0to1, inliers=inliers,
-                covariance=pose_covariance(points1, kpts1[has_depth], K1), translation_observed=True,
+                covariance=reprojection_covariance(points1, kpts1[has_depth], K1)[0], translation_observed=True,
                 parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], pose.R, K0, K1))))
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
-    pose = estimate_relative_pose(kpts0, kpts1, K0, K1, thresh_px=config.ransac_px,
-                                  confidence=config.ransac_confidence)
-    two_view = pose is not None and pose.num_inliers >= config.min_matches
-    if rotation is None and not two_view:
+    # The refined essential-matrix pose (its covariance is of another convention; recomputed below).
+    estimated = essential_pose(kpts0, kpts1, K0, K1, thresh_px=config.ransac_px, confidence=config.ransac_confidence)
+    pose = None if estimated is None else estimated.relative
+    if pose is not None and pose.num_inliers < config.min_matches:
+        pose = None  # too few inliers for a two-view pose
+    if rotation is not None:
+        R, rot_inliers = rotation
+    elif pose is not None:
+        R, rot_inliers = pose.R, np.zeros(len(kpts0), bool)
+    else:
         return None
-    R, rot_inliers = rotation if rotation is not None else (pose.R, np.zeros(len(kpts0), bool))
     # A pure-rotation fit absorbs part of a small sideways translation into the rotation; the
     # essential matrix does not, so its rotation is preferred unless it is way off (degenerate E).
-    if two_view and rotation_angle_deg(pose.R.T @ R) < MAX_ROTATION_DISAGREEMENT_DEG:
+    if pose is not None and rotation_angle_deg(pose.R.T @ R) < MAX_ROTATION_DISAGREEMENT_DEG:
         R = pose.R
     parallax = float(np.median(rotation_parallax(kpts0, kpts1, R, K0, K1)))
     if parallax < config.min_parallax_px:
@@ -310,17 +262,33 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
         # geometry (degenerate for the translation, not for verifying matches).
         inliers = rot_inliers | epipolar_inliers(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
         return _rotation_only(kpts0, kpts1, K0, K1, R, inliers, TrackingStatus.LOW_PARALLAX, parallax, config)
-    if not two_view:
+    if pose is None:
         return None
     status = _inlier_status(pose.num_inliers, config)
     if keyframe_has_depth or status is not TrackingStatus.VALID:
         return _rotation_only(kpts0, kpts1, K0, K1, pose.R, pose.inliers, TrackingStatus.FEW_MATCHES, parallax,
                               config)
-    X0 = triangulate(kpts0[pose.inliers], kpts1[pose.inliers], pose.T_0to1, K0, K1, 0.0)
-    ok = np.isfinite(X0).all(axis=1)
-    covariance = pose_covariance(X0[ok] @ pose.R.T + pose.t, kpts1[pose.inliers][ok], K1)
+    assert estimated is not None
+    covariance = _first_baseline_covariance(estimated.covariance, pose.T_0to1)
     return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
                           translation_observed=True, parallax_px=parallax)
+
+
+def _first_baseline_covariance(published: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
+    """(6, 6) right-perturbation covariance of the frame pose (module convention) from the
+    essential matrix's published one (parent axes, magnitude unknown). The Sampson errors it comes
+    from leave the points out, so the poorly known depths of a narrow baseline are accounted for
+    (a reprojection covariance on triangulated points would take them as exact). The baseline is
+    the segment's unit, so its magnitude is exact by definition: the UNOBSERVED_VARIANCE along
+    it is taken out again."""
+    T_kc = np.linalg.inv(T_0to1)
+    direction = T_kc[:3, 3] / np.linalg.norm(T_kc[:3, 3])
+    parent = np.array(published, np.float64, copy=True)
+    parent[:3, :3] -= UNOBSERVED_VARIANCE * np.outer(direction, direction)
+    J = np.zeros((6, 6))
+    J[:3, :3] = J[3:, 3:] = T_kc[:3, :3]
+    right = J.T @ parent @ J
+    return 0.5 * (right + right.T)
 
 
 def _rotation_only(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray,

@@ -1,32 +1,17 @@
-"""What the front end consumes (any pair matcher) and what it returns per frame."""
+"""What the front end returns per frame. What it consumes is any `stfm_core.matchers.PairMatcher`."""
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import Optional, Protocol
 
 import numpy as np
 
-# Variance given to pose components the measurements do not determine (the translation of a
-# rotation-only pose, everything of a LOST frame): large enough that a back end weighting by
-# the inverse ignores them, finite so that it can still be put into a ROS message.
-UNOBSERVED_VARIANCE = 1e6
+# The variance of pose components the measurements do not determine (the translation of a
+# rotation-only pose, everything of a LOST frame); re-exported from the covariance constants.
+from stfm_core.pose import UNOBSERVED_VARIANCE
 
-
-class MatchLike(Protocol):
-    """The fields of `stfm_core.MatchResult` the front end reads."""
-
-    keypoints0: np.ndarray  # (N, 2) pixels of image0
-    keypoints1: np.ndarray  # (N, 2) pixels of image1
-    confidence: np.ndarray  # (N,) higher = more trusted
-
-
-class PairMatcher(Protocol):
-    """Anything with the `stfm_core.Matcher.match` signature (the stfm matcher, `SiftMatcher`, ...)."""
-
-    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
-              depth1: Optional[np.ndarray] = None) -> MatchLike: ...
+__all__ = ["UNOBSERVED_VARIANCE", "TrackingStatus", "Tracks", "FrameResult"]
 
 
 class TrackingStatus(enum.IntEnum):
@@ -44,10 +29,11 @@ class Tracks:
     """The keypoints of one frame that continue persistent tracks, one row per track.
 
     ids: (N,) int64, unique in a frame, never reused for another point.
-    pixels: (N, 2) float32 (u, v) in the image as given.
-    normalized: (N, 2) float64 ``K^-1 [u, v, 1]`` (x, y at z = 1; the image must be undistorted).
+    pixels: (N, 2) float32 (u, v) raw pixels of the image as given (distorted, if it is).
+    normalized: (N, 2) float64 undistorted normalised coordinates (x, y at z = 1): ``K^-1 [u, v, 1]``
+        of the undistorted pixel (the camera model given to ``FrontEnd.process`` undistorts).
     confidence: (N,) float32 matcher score of the match that observed the track.
-    keyframe_pixels: (N, 2) float32 where the track lies in the keyframe.
+    keyframe_pixels: (N, 2) float32 where the track lies in the keyframe (raw pixels).
     depth: (N,) float32 depth of the point in this camera (metres if metric_scale, else the
         segment's unit), NaN where not known.
     velocity: (N, 2) float32 pixels per second since the previous frame, 0 where the track was not
@@ -91,7 +77,9 @@ class FrameResult:
         (translation first, as ROS's PoseWithCovariance; GTSAM's Pose3 puts rotation first).
         Units: squared metres (or squared segment units) and squared radians. Components the
         measurements do not fix carry ``UNOBSERVED_VARIANCE``; zeros for a segment's first frame
-        (which is its own keyframe). It counts matching noise only, not keyframe-depth errors.
+        (which is its own keyframe). Matching noise plus the matcher's shared error
+        (stfm_core.pose); a scale-free segment's first baseline also counts its unknown depths, but
+        PnP on depth takes the keyframe depths as exact (overconfident on triangulated depths).
     T_world_camera: accumulated odometry; the world is the first frame's camera. A LOST frame
         holds the last pose.
     world_covariance: (6, 6) of ``T_world_camera``, same convention: the keyframe's world

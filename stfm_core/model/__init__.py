@@ -1,5 +1,5 @@
 """The 3DG-STFM / LoFTR network, one step per module."""
 
-from .network import CoarseFeatures, Matches, STFMNet
+from .network import CoarseFeatures, NetworkMatches, STFMNet
 
-__all__ = ["CoarseFeatures", "Matches", "STFMNet"]
+__all__ = ["CoarseFeatures", "NetworkMatches", "STFMNet"]

@@ -6,7 +6,7 @@ state dicts load without renaming.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, cast
 
 import torch
 import torch.nn.functional as F
@@ -28,11 +28,16 @@ def conv3x3(in_planes: int, out_planes: int, stride: int = 1) -> nn.Conv2d:
 def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: Tensor) -> Tensor:
     """bn(conv(x)). In eval mode one convolution with the BatchNorm folded into its weights and bias:
     the same numbers, one pass less over the map (the fold itself costs next to nothing)."""
-    if bn.training:
-        return bn(conv(x))
+    if bn.training or bn.running_mean is None or bn.running_var is None:
+        return bn(conv(x))  # batch statistics (training, or no running ones kept): nothing to fold
     scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
     return F.conv2d(x, conv.weight * scale[:, None, None, None], bn.bias - bn.running_mean * scale, conv.stride,
                     conv.padding)
+
+
+def _leading_conv_bn(convs: nn.Sequential) -> tuple[nn.Conv2d, nn.BatchNorm2d]:
+    """The convolution and BatchNorm `convs` starts with (nn.Sequential's items are typed as Module)."""
+    return cast(nn.Conv2d, convs[0]), cast(nn.BatchNorm2d, convs[1])
 
 
 class BasicBlock(nn.Module):
@@ -52,7 +57,7 @@ class BasicBlock(nn.Module):
         y = self.relu(conv_bn(self.conv1, self.bn1, x))
         y = conv_bn(self.conv2, self.bn2, y)
         if self.downsample is not None:
-            x = conv_bn(self.downsample[0], self.downsample[1], x)
+            x = conv_bn(*_leading_conv_bn(self.downsample), x)
         return self.relu(x + y)
 
 
@@ -139,7 +144,7 @@ class ResNetFPN(nn.Module):
 
 def _conv_pair(convs: nn.Sequential, x: Tensor) -> Tensor:
     """`convs` (conv3x3, BN, activation, conv3x3) on x, the BatchNorm folded in eval mode."""
-    return convs[3](convs[2](conv_bn(convs[0], convs[1], x)))
+    return convs[3](convs[2](conv_bn(*_leading_conv_bn(convs), x)))
 
 
 def _conv_pair_in_blocks(convs: nn.Sequential, x: Tensor, blocks: Tensor, size: int) -> Tensor:
@@ -161,7 +166,7 @@ def _conv_pair_in_blocks(convs: nn.Sequential, x: Tensor, blocks: Tensor, size: 
     xs = bx[:, None] * size + offsets[None]
     inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
     inside = inside[:, None].to(x.dtype)
-    mid = convs[2](conv_bn(convs[0], convs[1], crops)) * inside
+    mid = convs[2](conv_bn(*_leading_conv_bn(convs), crops)) * inside
     out = convs[3](mid)[:, :, halo:halo + size, halo:halo + size]
     dense = x.new_zeros((b, out.shape[1], nby, size, nbx, size))
     dense[bi, :, by, :, bx, :] = out

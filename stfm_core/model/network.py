@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from ..config import ModelConfig
 from .attention import FeatureTransformer
 from .backbone import Pyramid, ResNetFPN, windows_to_blocks
-from .coarse import CoarseMatches, CoarseScores, cell_keypoints, dual_softmax, select_matches
+from .coarse import CoarseMatches, CoarseScores, cell_keypoints, dual_softmax, select_matches, streamed_matches
 from .fine import FineWindows, expectation
 from .position import SinePositionEncoding
 
@@ -44,12 +44,14 @@ class CoarseFeatures:
 
 
 @dataclass
-class Matches:
-    """Matches of a batch, in network-input pixels. All (M,) or (M, k).
+class NetworkMatches:
+    """The network's matches of a batch, in network-input pixels (tensors; Matcher turns them into a
+    MatchResult per pair, in image pixels). All (M,) or (M, k).
 
     b_ids, i_ids, j_ids: batch index and coarse cells; confidence: dual-softmax score;
     keypoints0_c / keypoints1_c: cell corners; keypoints0 = keypoints0_c; keypoints1: refined;
-    expec_f (M, 3): fine offset in window coordinates and its std; scores: the coarse scores.
+    expec_f (M, 3): fine offset in window coordinates and its std; scores: the dense coarse scores, or None
+    when the coarse matches were streamed (the default at inference: the (B, L, S) matrix is never built).
     """
 
     b_ids: Tensor
@@ -61,7 +63,7 @@ class Matches:
     keypoints0: Tensor
     keypoints1: Tensor
     expec_f: Tensor
-    scores: CoarseScores
+    scores: Optional[CoarseScores]
 
 
 class STFMNet(nn.Module):
@@ -119,8 +121,9 @@ class STFMNet(nn.Module):
             blocks0 = windows_to_blocks(b_ids, i_ids, feats.shape0_c, b, stride, window_size)
             blocks1 = windows_to_blocks(b_ids, j_ids, feats.shape1_c, b, stride, window_size)
         if len(feats.pyramids) == 1:
-            blocks = None if blocks0 is None else torch.cat([blocks0, blocks1])
-            return self.backbone.top_down(feats.pyramids[0], blocks).chunk(2)
+            blocks = None if blocks0 is None or blocks1 is None else torch.cat([blocks0, blocks1])
+            feat_f0, feat_f1 = self.backbone.top_down(feats.pyramids[0], blocks).chunk(2)
+            return feat_f0, feat_f1
         return (self.backbone.top_down(feats.pyramids[0], blocks0),
                 self.backbone.top_down(feats.pyramids[1], blocks1))
 
@@ -142,28 +145,38 @@ class STFMNet(nn.Module):
 
     def forward(self, image0: Tensor, image1: Tensor, mask0: Optional[Tensor] = None, mask1: Optional[Tensor] = None,
                 *, match_threshold: Optional[float] = None, border_rm: Optional[int] = None,
-                window_size: Optional[int] = None) -> Matches:
-        """Images (B, C, H, W) -> Matches. Settings default to the config's."""
+                window_size: Optional[int] = None, dense_coarse: bool = False) -> NetworkMatches:
+        """Images (B, C, H, W) -> NetworkMatches. Settings default to the config's.
+
+        The coarse matches are streamed (`streamed_matches`: memory O(N x tile) instead of the N x N
+        dual-softmax matrix); `dense_coarse=True` builds the matrix as training does and returns it in
+        `NetworkMatches.scores` (the same matches; kept for tests and the benchmark's baseline).
+        """
         cfg = self.config
         threshold = cfg.match_threshold if match_threshold is None else match_threshold
         border = cfg.border_rm if border_rm is None else border_rm
         window = cfg.window_size if window_size is None else window_size
         feats = self.encode(image0, image1, mask0, mask1)
-        scores = self.score(feats)
-        coarse = select_matches(scores.conf, threshold, border, feats.shape0_c, feats.shape1_c, feats.mask0_c,
-                                feats.mask1_c)
+        scores: Optional[CoarseScores] = None
+        if dense_coarse:
+            scores = self.score(feats)
+            coarse = select_matches(scores.conf, threshold, border, feats.shape0_c, feats.shape1_c, feats.mask0_c,
+                                    feats.mask1_c)
+        else:
+            coarse = streamed_matches(feats.feat_c0, feats.feat_c1, cfg.dsmax_temperature, threshold, border,
+                                      feats.shape0_c, feats.shape1_c, feats.mask0_c, feats.mask1_c)
         expec_f = self.refine(feats, coarse.b_ids, coarse.i_ids, coarse.j_ids, window)
         return assemble_matches(coarse, expec_f, scores, feats, window)
 
 
-def assemble_matches(coarse: CoarseMatches, expec_f: Tensor, scores: CoarseScores, feats: CoarseFeatures,
-                     window_size: int) -> Matches:
+def assemble_matches(coarse: CoarseMatches, expec_f: Tensor, scores: Optional[CoarseScores], feats: CoarseFeatures,
+                     window_size: int) -> NetworkMatches:
     """Pixel coordinates of coarse matches and their fine refinement (network-input pixels)."""
     kpts0_c = cell_keypoints(coarse.i_ids, feats.shape0_c[1], COARSE_SCALE)
     kpts1_c = cell_keypoints(coarse.j_ids, feats.shape1_c[1], COARSE_SCALE)
     kpts1_f = kpts1_c + expec_f[:, :2].float() * (window_size // 2) * FINE_SCALE
-    return Matches(coarse.b_ids, coarse.i_ids, coarse.j_ids, coarse.confidence.float(), kpts0_c, kpts1_c, kpts0_c,
-                   kpts1_f, expec_f, scores)
+    return NetworkMatches(coarse.b_ids, coarse.i_ids, coarse.j_ids, coarse.confidence.float(), kpts0_c, kpts1_c,
+                          kpts0_c, kpts1_f, expec_f, scores)
 
 
 def _coarse_mask(mask: Optional[Tensor], shape_c: tuple[int, int]) -> Optional[Tensor]:

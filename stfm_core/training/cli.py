@@ -6,7 +6,19 @@ import argparse
 import dataclasses
 from typing import Optional
 
+from ..data.mixture import MIXES
 from .trainer import TrainConfig, Trainer, init_distributed
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'640x480' -> (640, 480)"""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 640x480, got {text!r}") from None
+    if width < 64 or height < 64 or width % 8 or height % 8:
+        raise argparse.ArgumentTypeError(f"size {text!r}: both sides must be >= 64 and multiples of 8")
+    return width, height
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -15,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("role", choices=["teacher", "student"])
     p.add_argument("--out", required=True, help="run directory: last.ckpt (full state), model.pt, log.csv")
     p.add_argument("--teacher", help="teacher checkpoint for distillation (student)")
+    p.add_argument("--init", help="fine-tune: start from this checkpoint (same architecture as --model)")
     p.add_argument("--unimodal", action="store_true", help="student without teacher (ground truth only)")
     p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
     p.add_argument("--model", default="lite", choices=["lite", "slim", "full"])
@@ -25,9 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, help="peak learning rate (default: 6e-3 * sqrt(global batch / 64))")
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
+    p.add_argument("--size-cycle", nargs="+", default=(), metavar="WxH", type=_size,
+                   help="multi-scale: micro-batch m is rendered at the (m mod n)-th size, e.g. 320x240 640x480")
     p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     p.add_argument("--texture-dir", help="folder of photos used as textures (optional)")
-    p.add_argument("--photo-fraction", type=float, default=0.5, help="share of photo-plane pairs (with --texture-dir)")
+    p.add_argument("--photo-fraction", type=float, default=0.5,
+                   help="share of photo-plane pairs (with --texture-dir, data mix v1)")
+    p.add_argument("--data-mix", choices=MIXES, default="v1",
+                   help="v1: rooms + photo planes; v2: adds rotation, scale, streets, corridors, appearance changes")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--val-pairs", type=int, default=48)
     p.add_argument("--checkpoint-minutes", type=float, default=3.0)
@@ -39,11 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(role=args.role, model=args.model, out_dir=args.out, teacher_checkpoint=args.teacher,
+                       init_checkpoint=args.init,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
                        batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
                        height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,
                        max_minutes=args.minutes, precision=args.precision, checkpoint_minutes=args.checkpoint_minutes,
-                       val_every=args.val_every, val_pairs=args.val_pairs, texture_dir=args.texture_dir, photo_fraction=args.photo_fraction,
+                       val_every=args.val_every, val_pairs=args.val_pairs, texture_dir=args.texture_dir,
+                       photo_fraction=args.photo_fraction,
+                       data_mix=args.data_mix, size_cycle=tuple(args.size_cycle),
                        workers=args.workers, seed=args.seed)
 
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from ..data.sample import PairBatch
 from ..distill import FrozenTeacher
 from ..losses import LossTerms, LossWeights, coarse_pair_weight, student_loss, teacher_loss
 from ..model import STFMNet
 from ..model.coarse import select_matches
+from ..model.network import COARSE_SCALE
 from ..preprocess import normalise_images
 from ..supervision import coarse_supervision, fine_supervision, sample_training_matches
 
@@ -52,7 +53,7 @@ class TrainingStep(nn.Module):
         # network input (MegaDepth's resize is applied to K and depth too), so no scale factors here.
         with torch.autocast(x0.device.type, enabled=False):
             sup = coarse_supervision(batch.depth0, batch.depth1, batch.K0, batch.K1, batch.T_0to1, batch.T_1to0,
-                                     feats.shape0_c, feats.shape1_c, scale=8, mask0=m0, mask1=m1)
+                                     feats.shape0_c, feats.shape1_c, scale=COARSE_SCALE, mask0=m0, mask1=m1)
         pred = select_matches(scores.conf.detach().float(), cfg.match_threshold, cfg.border_rm, feats.shape0_c,
                               feats.shape1_c, feats.mask0_c, feats.mask1_c)
         cells = min(feats.feat_c0.shape[1], feats.feat_c1.shape[1]) * b
@@ -63,7 +64,8 @@ class TrainingStep(nn.Module):
         expec_f = self.net.refine(feats, chosen.b_ids, chosen.i_ids, chosen.j_ids, window)
         with torch.autocast(x0.device.type, enabled=False):
             expec_f_gt = fine_supervision(sup, chosen.b_ids, chosen.i_ids, chosen.j_ids, window, 2)
-        weight = None if feats.mask0_c is None else coarse_pair_weight(feats.mask0_c, feats.mask1_c)
+        weight = (None if feats.mask0_c is None or feats.mask1_c is None
+                  else coarse_pair_weight(feats.mask0_c, feats.mask1_c))
         if self.teacher is None:
             return teacher_loss(scores.conf, sup.conf_matrix_gt, expec_f, expec_f_gt, weights=self.weights,
                                 coarse_weight=weight, sparse=self.sparse)

@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Sequence
 
 import torch
 import torch.distributed as dist
@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from .. import checkpoints
 from ..config import preset
+from ..data.mixture import TrainingMixture
 from ..data.sample import PairBatch, RGBDPair, collate_pairs
 from ..distill import FrozenTeacher
 from ..errors import CheckpointError
@@ -48,12 +49,14 @@ class TrainConfig:
     model: str = "lite"
     out_dir: str = "runs/teacher"
     teacher_checkpoint: Optional[str] = None
+    init_checkpoint: Optional[str] = None  # fine-tune: start from these weights (same architecture)
     use_mqd: bool = True
     use_attentive: bool = True
     batch_size: int = 4  # per process and per accumulation step
     accumulate: int = 1
     width: int = 320
-    height: int = 240
+    height: int = 240  # (width, height): the validation size, and the training size without size_cycle
+    size_cycle: tuple[tuple[int, int], ...] = ()  # multi-scale: micro-batch m has size size_cycle[m % n]
     lr: Optional[float] = None
     weight_decay: float = 0.1
     warmup_steps: int = 200
@@ -65,7 +68,8 @@ class TrainConfig:
     val_every: int = 500
     val_pairs: int = 48
     texture_dir: Optional[str] = None
-    photo_fraction: float = 0.5  # share of photo-plane pairs when texture_dir is given
+    photo_fraction: float = 0.5  # share of photo-plane pairs when texture_dir is given (mix v1)
+    data_mix: str = "v1"  # see data/mixture.py: v1 rooms + photo planes, v2 adds the real sets' conditions
     workers: int = 1
     seed: int = 66
     mqd_temperature: float = 2.0
@@ -94,30 +98,23 @@ def sample_seed(index: int) -> int:
 
 
 class SeedDataset(Dataset):
-    """index -> RGBDPair of seed `sample_seed(index)`: a synthetic room, or (with a photo folder, for
-    `photo_fraction` of the indices) a photo plane. Renderers are made lazily, once per worker."""
+    """index -> RGBDPair of seed `sample_seed(index)` from the run's data mix (``data/mixture.py``).
 
-    def __init__(self, width: int, height: int, texture_dir: Optional[str], photo_fraction: float = 0.0) -> None:
-        self.width, self.height, self.texture_dir = width, height, texture_dir
-        self.photo_fraction = photo_fraction if texture_dir else 0.0
-        self._scenes = None
-        self._planes = None
+    sizes: the (W, H) of micro-batch m is sizes[m % len(sizes)] (m = index // batch_size), so every batch
+    has one size, multi-scale training cycles through them, and the size of a sample depends only on its
+    index (exact resume). Renderers are made lazily, once per worker."""
+
+    def __init__(self, sizes: Sequence[tuple[int, int]], texture_dir: Optional[str], photo_fraction: float = 0.0,
+                 mix: str = "v1", batch_size: int = 1) -> None:
+        self.mixtures = [TrainingMixture(size, texture_dir, mix, photo_fraction) for size in sizes]
+        self.batch_size = batch_size
 
     def __len__(self) -> int:
         return 2**62
 
     def __getitem__(self, index: int) -> RGBDPair:
-        seed = sample_seed(index)
-        if (seed % 1000) < 1000 * self.photo_fraction:
-            if self._planes is None:
-                from ..data.photo_planes import PhotoPlanes
-                self._planes = PhotoPlanes(Path(self.texture_dir), size=(self.width, self.height))
-            return self._planes.render_pair(seed)
-        if self._scenes is None:
-            from ..data.synthetic import SyntheticScenes
-            self._scenes = SyntheticScenes(texture_dir=Path(self.texture_dir) if self.texture_dir else None,
-                                           size=(self.width, self.height))
-        return self._scenes.render_pair(seed)
+        mixture = self.mixtures[(index // self.batch_size) % len(self.mixtures)]
+        return mixture.render_pair(sample_seed(index))
 
 
 class StepSampler(Sampler[int]):
@@ -160,7 +157,12 @@ class Trainer:
         model_cfg = preset(cfg.model).replace(in_channels=4 if cfg.role == "teacher" else 3)
         torch.manual_seed(cfg.seed)
         # channels_last: oneDNN's convolutions (forward and backward) run ~25% faster on it on CPU
-        self.net = STFMNet(model_cfg).to(self.device, memory_format=torch.channels_last)
+        self.net = STFMNet(model_cfg)
+        if cfg.init_checkpoint:
+            checkpoints.load_into(self.net, checkpoints.load_checkpoint(cfg.init_checkpoint).state_dict,
+                                  cfg.init_checkpoint)
+        # (torch's stubs leave memory_format out of Module.to's overloads; Module.to takes it)
+        self.net.to(self.device, memory_format=torch.channels_last)  # type: ignore[call-overload]
         teacher = self._load_teacher() if cfg.role == "student" and (cfg.use_mqd or cfg.use_attentive) else None
         self.step_module = TrainingStep(self.net, teacher, use_mqd=cfg.use_mqd, use_attentive=cfg.use_attentive,
                                         weights=LossWeights.indoor(), mqd_temperature=cfg.mqd_temperature,
@@ -175,8 +177,9 @@ class Trainer:
         self.engine: torch.nn.Module = self.step_module
         if self.world > 1:
             # find_unused_parameters: a batch without any ground-truth match skips the fine level
-            self.engine = DistributedDataParallel(self.step_module, find_unused_parameters=True,
-                                                  device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            self.engine = DistributedDataParallel(
+                self.step_module, find_unused_parameters=True,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def _load_teacher(self) -> FrozenTeacher:
         if not self.cfg.teacher_checkpoint:
@@ -184,7 +187,7 @@ class Trainer:
         loaded = checkpoints.load_checkpoint(self.cfg.teacher_checkpoint)
         net = STFMNet(loaded.config)
         checkpoints.load_into(net, loaded.state_dict, self.cfg.teacher_checkpoint)
-        return FrozenTeacher(net.to(self.device, memory_format=torch.channels_last))
+        return FrozenTeacher(net.to(self.device, memory_format=torch.channels_last))  # type: ignore[call-overload]
 
     # -- checkpoints --------------------------------------------------------------------------------
     @property
@@ -206,13 +209,22 @@ class Trainer:
         checkpoints.save_model(self.out / "model.pt", self.net.state_dict(), self.net.config, self.meta())
 
     def meta(self) -> dict:
-        return {"role": self.cfg.role, "variant": self.cfg.variant, "steps": self.step, "pairs_seen": self.pairs_seen,
-                "wall_time_s": round(self.wall_s, 1), "global_batch": self.cfg.global_batch,
-                "image_size": [self.cfg.width, self.cfg.height], "precision": self.cfg.precision,
-                "data": "synthetic RGB-D rooms" + (f" with photo textures and {self.cfg.photo_fraction:.0%} photo-plane "
-                                                   f"pairs from {self.cfg.texture_dir}" if self.cfg.texture_dir
-                                                   else " with procedural textures"),
-                "device": str(self.device), "world_size": self.world}
+        """Provenance stored in model.pt. steps / pairs / wall time count this run only (not `init`'s)."""
+        cfg = self.cfg
+        if cfg.data_mix == "v2":
+            data = ("synthetic mix v2 (data/mixture.py): rotated rooms, photo planes (mild and wide: scale 0.5-2x, "
+                    "rotation +-30 deg, tilt <= 70 deg), streets and corridors with forward motion, appearance "
+                    "changes" + (f"; photos from {cfg.texture_dir}" if cfg.texture_dir else "; procedural textures"))
+        else:
+            data = "synthetic RGB-D rooms" + (f" with photo textures and {cfg.photo_fraction:.0%} photo-plane "
+                                              f"pairs from {cfg.texture_dir}" if cfg.texture_dir
+                                              else " with procedural textures")
+        return {"role": cfg.role, "variant": cfg.variant, "init": cfg.init_checkpoint, "steps": self.step,
+                "pairs_seen": self.pairs_seen, "wall_time_s": round(self.wall_s, 1), "global_batch": cfg.global_batch,
+                "image_size": [cfg.width, cfg.height],
+                "size_cycle": [list(size) for size in cfg.size_cycle], "precision": cfg.precision,
+                "data_mix": cfg.data_mix,
+                "data": data, "device": str(self.device), "world_size": self.world}
 
     def resume(self) -> bool:
         if not self.state_path.exists():
@@ -229,7 +241,9 @@ class Trainer:
     def loader(self) -> Iterator[PairBatch]:
         cfg = self.cfg
         sampler = StepSampler(self.step, cfg.batch_size, cfg.accumulate, self.rank, self.world)
-        dl = DataLoader(SeedDataset(cfg.width, cfg.height, cfg.texture_dir, cfg.photo_fraction), batch_size=cfg.batch_size,
+        sizes = cfg.size_cycle or ((cfg.width, cfg.height),)
+        dl = DataLoader(SeedDataset(sizes, cfg.texture_dir, cfg.photo_fraction, cfg.data_mix, cfg.batch_size),
+                        batch_size=cfg.batch_size,
                         sampler=sampler, num_workers=cfg.workers, collate_fn=collate_pairs,
                         persistent_workers=cfg.workers > 0, prefetch_factor=4 if cfg.workers > 0 else None)
         return iter(dl)
@@ -274,6 +288,7 @@ class Trainer:
         last_ckpt = time.monotonic()
         started = time.monotonic()
         base_wall = self.wall_s
+        validated_at: Optional[int] = None
         try:
             while self.step < cfg.max_steps and (deadline is None or time.monotonic() < deadline):
                 logged = self.train_step([next(batches) for _ in range(cfg.accumulate)])
@@ -284,15 +299,16 @@ class Trainer:
                        "lr": self.scheduler.get_last_lr()[0], **{k: round(v, 5) for k, v in logged.items()}}
                 if self.step % cfg.val_every == 0 or self.step == cfg.max_steps:
                     row.update(self.validate())
+                    validated_at = self.step
                 self._log(log_path, row)
                 bar.update(1)
                 bar.set_postfix(loss=f"{logged['total']:.3f}")
                 if time.monotonic() - last_ckpt > cfg.checkpoint_minutes * 60:
                     self.save()
                     last_ckpt = time.monotonic()
-            final = self.validate()
-            self._log(log_path, {"step": self.step, "pairs_seen": self.pairs_seen, "wall_s": round(self.wall_s, 1),
-                                 **final})
+            if validated_at != self.step:  # stopped by the time limit: validate where it stopped
+                self._log(log_path, {"step": self.step, "pairs_seen": self.pairs_seen,
+                                     "wall_s": round(self.wall_s, 1), **self.validate()})
             self.save()
         finally:
             bar.close()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from functools import lru_cache
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -14,22 +13,29 @@ from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, sy
 from ..model import STFMNet
 from ..preprocess import normalise_images
 
+VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
 
-@lru_cache(maxsize=4)
-def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[str]) -> tuple[RGBDPair, ...]:
-    from ..data.synthetic import VALIDATION_SEEDS, SyntheticScenes
-    scenes = SyntheticScenes(texture_dir=Path(texture_dir) if texture_dir else None, size=(width, height))
-    return tuple(scenes.render_pair(seed) for seed in list(VALIDATION_SEEDS)[:count])
+
+@lru_cache(maxsize=8)
+def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[str],
+                     family: str = "rooms_v1") -> tuple[RGBDPair, ...]:
+    """The first `count` held-out seeds of one family. rooms_v1 (the default, and what the training log
+    reports) is the validation of every run so far: rooms without rotation or appearance changes; the
+    other families are those of data mix v2 (``data/mixture.py``) with its appearance changes."""
+    from ..data.mixture import TrainingMixture
+    from ..data.synthetic import VALIDATION_SEEDS
+    mixture = TrainingMixture((width, height), texture_dir, "v2")
+    return tuple(mixture.render_family(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
 
 
 @torch.no_grad()
 def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
-             device: torch.device) -> dict[str, float]:
+             device: torch.device, family: str = "rooms_v1") -> dict[str, float]:
     """Match `count` held-out pairs with the network's default settings; AUC in percent."""
     was_training = net.training
     net.eval()
     errors, precisions, counts = [], [], []
-    for pair in validation_pairs(count, width, height, texture_dir):
+    for pair in validation_pairs(count, width, height, texture_dir, family):
         def tensor(img: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255).to(device)
         d0 = torch.from_numpy(pair.depth0)[None].to(device)
@@ -50,3 +56,40 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
     auc = pose_auc(errors, (5, 10, 20))
     return {"val_auc5": 100 * auc[5], "val_auc10": 100 * auc[10], "val_auc20": 100 * auc[20],
             "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts))}
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """Compare checkpoints on the held-out synthetic families (synthetic only: never the shared sets).
+
+    python -m stfm_core.training.validate --checkpoint old=stfm_core/weights/student_lite.pt \
+        --checkpoint new=runs/x/model.pt --size 640 480 --pairs 24 --texture-dir ../shared/data/train-photos
+    """
+    import argparse
+
+    from .. import checkpoints
+    parser = argparse.ArgumentParser(prog="python -m stfm_core.training.validate", description=main.__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", action="append", required=True, metavar="NAME=PATH")
+    parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
+    parser.add_argument("--pairs", type=int, default=24, help="held-out seeds per family")
+    parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES,
+                        help="families to run (default: all)")
+    parser.add_argument("--texture-dir")
+    args = parser.parse_args(argv)
+    families = args.family or list(VALIDATION_FAMILIES)
+    print("| checkpoint | family | pairs | AUC@5 | AUC@10 | AUC@20 | precision | matches |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for spec in args.checkpoint:
+        name, _, path = spec.partition("=")
+        loaded = checkpoints.load_checkpoint(path)
+        net = STFMNet(loaded.config)
+        checkpoints.load_into(net, loaded.state_dict, path)
+        for family in families:
+            r = validate(net, args.pairs, args.size[0], args.size[1], args.texture_dir, torch.device("cpu"), family)
+            print(f"| {name} | {family} | {args.pairs} | {r['val_auc5']:.1f} | {r['val_auc10']:.1f} | "
+                  f"{r['val_auc20']:.1f} | {r['val_precision']:.1f} | {r['val_matches']:.0f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -38,9 +38,11 @@ def open_dataset(name: str, root: Optional[Path | str]) -> PairReader:
     if key not in READERS:
         raise DatasetError(f"unknown data set {name!r}; known: {', '.join(sorted([*READERS, *ALIASES]))}")
     reader = READERS[key]
-    if root is None and reader is not SyntheticReader:
+    if root is not None:
+        return reader(root)
+    if reader is not SyntheticReader:
         raise DatasetError(f"data set {name!r} needs --root")
-    return reader(root) if root is not None else reader()
+    return SyntheticReader()  # rendered on the fly: the one reader without a folder
 
 
 def detect_dataset(root: Path) -> Optional[str]:

@@ -57,14 +57,6 @@ class PairReader(ABC):
             raise DatasetError(f"{self.name}: no evaluable pairs found under {self.root}")
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """Image file -> uint8 (H, W, 3) RGB (grayscale files are replicated to 3 channels)."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DatasetError(f"cannot read image {path}")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def read_depth_png(path: Path, units_per_metre: float) -> np.ndarray:
     """16-bit depth PNG -> float32 (H, W) metres; 0 stays 0 (invalid)."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -132,7 +124,8 @@ def frame_pairs(num_frames: int, gaps: Sequence[int], stride: int = 1) -> list[t
     return sorted(set(pairs))
 
 
-def find_image(folder: Path, stem: str, suffixes: Sequence[str] = (".png", ".jpg", ".jpeg", ".ppm", ".pgm")) -> Optional[Path]:
+def find_image(folder: Path, stem: str,
+               suffixes: Sequence[str] = (".png", ".jpg", ".jpeg", ".ppm", ".pgm")) -> Optional[Path]:
     """``folder/stem.<suffix>`` for the first suffix that exists, else None."""
     for suffix in suffixes:
         for candidate in (folder / f"{stem}{suffix}", folder / f"{stem}{suffix.upper()}"):

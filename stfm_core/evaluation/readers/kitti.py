@@ -21,9 +21,10 @@ from typing import Optional
 
 import numpy as np
 
-from stfm_core.evaluation.readers.base import DatasetError, PairReader, frame_pairs, read_rgb
+from stfm_core.evaluation.readers.base import DatasetError, PairReader, frame_pairs
 from stfm_core.evaluation.types import EvalPair, PoseGT
 from stfm_core.geometry import se3_compose, se3_inverse
+from stfm_core.image_io import read_rgb
 
 DEFAULT_GAP = 5
 IMAGE_DIRS = ("image_0", "image_l")
@@ -66,7 +67,10 @@ def read_poses(path: Path) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _Sequence:
+class KittiSequence:
+    """One sequence: its images in frame order, camera-to-world poses (M, 4, 4) indexed by frame
+    number, and K (3, 3) of cam0."""
+
     name: str
     images: list[Path]
     poses: np.ndarray
@@ -84,7 +88,7 @@ class KittiOdometryReader(PairReader):
         super().__init__(root)
         self._pairs: list[tuple[Path, Path, np.ndarray, np.ndarray]] = []
         for seq_dir in self._sequence_dirs(self.root):
-            seq = self._read_sequence(seq_dir)
+            seq = self.read_sequence(seq_dir)
             for i, j in frame_pairs(len(seq.images), [gap], stride=gap):
                 a, b = seq.images[i], seq.images[j]
                 T = se3_compose(se3_inverse(seq.poses[int(b.stem)]), seq.poses[int(a.stem)])
@@ -116,7 +120,8 @@ class KittiOdometryReader(PairReader):
         return official if official.is_file() else None
 
     @classmethod
-    def _read_sequence(cls, seq: Path) -> _Sequence:
+    def read_sequence(cls, seq: Path) -> KittiSequence:
+        """The sequence in folder ``seq``; raises DatasetError."""
         poses_path = cls._poses_file(seq)
         if poses_path is None:
             raise DatasetError(f"kitti: no poses*.txt for sequence {seq}")
@@ -127,7 +132,7 @@ class KittiOdometryReader(PairReader):
         beyond = [p.name for p in images if int(p.stem) >= len(poses)]
         if beyond:
             raise DatasetError(f"kitti: {poses_path} has {len(poses)} poses but images up to {beyond[-1]}")
-        return _Sequence(seq.name, images, poses, cls._intrinsics(seq, poses_path))
+        return KittiSequence(seq.name, images, poses, cls._intrinsics(seq, poses_path))
 
     @staticmethod
     def _intrinsics(seq: Path, poses_path: Path) -> np.ndarray:

@@ -24,10 +24,10 @@ from stfm_core.evaluation.readers.base import (
     PairReader,
     frame_pairs,
     read_depth_png,
-    read_rgb,
 )
 from stfm_core.evaluation.types import EvalPair, PoseGT
 from stfm_core.geometry import make_se3, se3_compose, se3_inverse
+from stfm_core.image_io import read_rgb
 
 MIDDLEBURY_GAPS = (1, 2)
 

@@ -13,10 +13,12 @@ pixel origin at the top-left pixel centre (0-based, as OpenCV's warpPerspective)
 from __future__ import annotations
 
 from pathlib import Path
+
 import numpy as np
 
-from stfm_core.evaluation.readers.base import DatasetError, PairReader, find_image, read_matrix, read_rgb
+from stfm_core.evaluation.readers.base import DatasetError, PairReader, find_image, read_matrix
 from stfm_core.evaluation.types import CorrespondenceGT, EvalPair, HomographyGT
+from stfm_core.image_io import read_rgb
 
 # Sequences LoFTR / DKM exclude from HPatches (reference-code facts §6).
 HPATCHES_EXCLUDED = frozenset(

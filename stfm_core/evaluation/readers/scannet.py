@@ -18,10 +18,10 @@ from stfm_core.evaluation.readers.base import (
     DatasetError,
     PairReader,
     read_depth_png,
-    read_rgb,
     resize_with_intrinsics,
 )
 from stfm_core.evaluation.types import EvalPair, PoseGT
+from stfm_core.image_io import read_rgb
 
 EVAL_SIZE = (640, 480)  # (W, H) of the SuperGlue / LoFTR ScanNet protocol
 PAIRS_FILE_GLOB = "*pairs_with_gt*.txt"

@@ -23,11 +23,11 @@ from stfm_core.evaluation.readers.base import (
     PairReader,
     frame_pairs,
     read_depth_png,
-    read_rgb,
     undistort_with_intrinsics,
 )
 from stfm_core.evaluation.types import EvalPair, PoseGT
 from stfm_core.geometry import make_se3, quaternion_to_rotation, se3_compose, se3_inverse
+from stfm_core.image_io import read_rgb
 
 DEPTH_UNITS_PER_METRE = 5000.0
 MAX_TIME_GAP_S = 0.02  # TUM's associate.py default
@@ -90,7 +90,10 @@ def nearest(times: np.ndarray, t: float) -> tuple[int, float]:
 
 
 @dataclass(frozen=True)
-class _Frame:
+class TumFrame:
+    """One colour frame of a sequence: its PNG, the nearest depth PNG (None: none within 20 ms),
+    the nearest ground-truth pose T_w_c (4, 4) and the camera."""
+
     rgb: Path
     depth: Optional[Path]
     T_w_c: np.ndarray
@@ -111,13 +114,13 @@ class TumRgbdReader(PairReader):
 
     def __init__(self, root: Path | str, gap: int = DEFAULT_GAP) -> None:
         super().__init__(root)
-        self._pairs: list[tuple[_Frame, _Frame]] = []
+        self._pairs: list[tuple[TumFrame, TumFrame]] = []
         self.skipped_sequences: list[str] = []
         for seq in self._sequence_dirs(self.root):
             if not (seq / "groundtruth.txt").is_file():
                 self.skipped_sequences.append(seq.name)
                 continue
-            frames = self._frames(seq)
+            frames = self.sequence_frames(seq)
             for i, j in frame_pairs(len(frames), [gap]):
                 self._pairs.append((frames[i], frames[j]))
                 self.pair_names.append(f"{seq.name}/{frames[i].rgb.stem}_{frames[j].rgb.stem}")
@@ -134,7 +137,8 @@ class TumRgbdReader(PairReader):
         return any((d / "groundtruth.txt").is_file() for d in cls._sequence_dirs(root))
 
     @staticmethod
-    def _frames(seq: Path) -> list[_Frame]:
+    def sequence_frames(seq: Path) -> list[TumFrame]:
+        """The frames of sequence folder ``seq`` that have a ground-truth pose, in time order."""
         camera = camera_for_sequence(seq.name)
         gt_times, gt_poses = read_trajectory(seq / "groundtruth.txt")
         order = np.argsort(gt_times)
@@ -150,18 +154,19 @@ class TumRgbdReader(PairReader):
             if len(depth_times):
                 d, dgap = nearest(depth_times, t)
                 depth = depth_files[d] if dgap <= MAX_TIME_GAP_S else None
-            frames.append(_Frame(rgb, depth, gt_poses[k], camera))
+            frames.append(TumFrame(rgb, depth, gt_poses[k], camera))
         return frames
 
     @staticmethod
-    def _image_and_depth(frame: _Frame) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    def load_frame(frame: TumFrame) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """image (H, W, 3) uint8 RGB and depth (H, W) float32 m or None, both undistorted."""
         depth = read_depth_png(frame.depth, DEPTH_UNITS_PER_METRE) if frame.depth else None
         return undistort_with_intrinsics(read_rgb(frame.rgb), frame.camera.K, frame.camera.dist, depth)
 
     def load(self, index: int) -> EvalPair:
         f0, f1 = self._pairs[index]
-        image0, depth0 = self._image_and_depth(f0)
-        image1, depth1 = self._image_and_depth(f1)
+        image0, depth0 = self.load_frame(f0)
+        image1, depth1 = self.load_frame(f1)
         T_0to1 = se3_compose(se3_inverse(f1.T_w_c), f0.T_w_c)
         both = depth0 is not None and depth1 is not None
         return EvalPair(

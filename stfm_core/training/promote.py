@@ -1,0 +1,62 @@
+"""Make a run's model.pt the embedded student, keeping the provenance of every training stage.
+
+    python -m stfm_core.training.promote runs/ft640v2/model.pt [--dest stfm_core/weights/student_lite.pt]
+
+A fine-tune's meta counts only its own steps; the weights it started from were trained before. The
+embedded file's meta therefore gets `history`: the meta of every earlier stage (oldest first), and
+`cumulative`: steps, pairs and hours summed over all stages. Only for checkpoints chosen on the
+held-out synthetic validation (never on ../shared/data).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Optional
+
+from .. import checkpoints
+
+EMBEDDED_STUDENT = Path(__file__).resolve().parents[1] / "weights" / "student_lite.pt"
+
+
+def promote(source: Path, dest: Path = EMBEDDED_STUDENT) -> dict:
+    """Write `source`'s weights to `dest` with the stage history of `dest`'s current file; returns the meta."""
+    new = checkpoints.read_file(source)
+    old_meta = dict(checkpoints.read_file(dest)["meta"]) if dest.exists() else {}
+    history = list(old_meta.pop("history", []))
+    old_meta.pop("cumulative", None)
+    if old_meta:
+        history.append(old_meta)
+    meta = dict(new["meta"])
+    # Stages between the embedded weights and this run (a fine-tune of a fine-tune): follow `init`.
+    between: list[dict] = []
+    init = meta.get("init")
+    while init and Path(init).resolve() != dest.resolve() and Path(init).exists() and len(between) < 20:
+        stage = dict(checkpoints.read_file(init)["meta"])
+        between.insert(0, stage)
+        init = stage.get("init")
+    history += between
+    stages = history + [meta]
+    meta["history"] = history
+    meta["cumulative"] = {"stages": len(stages),
+                          "steps": sum(int(s.get("steps", 0)) for s in stages),
+                          "pairs_seen": sum(int(s.get("pairs_seen", 0)) for s in stages),
+                          "hours": round(sum(float(s.get("wall_time_s", 0.0)) for s in stages) / 3600, 2)}
+    loaded = checkpoints.load_checkpoint(source)
+    checkpoints.save_model(dest, loaded.state_dict, loaded.config, meta)
+    return meta
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m stfm_core.training.promote", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("source", type=Path, help="a run's model.pt")
+    parser.add_argument("--dest", type=Path, default=EMBEDDED_STUDENT)
+    args = parser.parse_args(argv)
+    meta = promote(args.source, args.dest)
+    print(f"wrote {args.dest}: {meta['cumulative']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
