@@ -193,7 +193,8 @@ class MatchingPipeline:
         """Add the relative pose (or the reason there is none)."""
         t0 = time.perf_counter()
         kpts0, kpts1 = matches.keypoints0.astype(np.float64), matches.keypoints1.astype(np.float64)
-        pose, pose_problem = estimate_pose(kpts0, kpts1, matches.decoded, self.settings)
+        pose, pose_problem = estimate_pose(kpts0, kpts1, matches.decoded, self.settings,
+                                           depth_at_kpts0=matches.depth0)
         timings = replace(matches.timings, pose_s=time.perf_counter() - t0)
         return PairResult(
             **{f.name: getattr(matches, f.name) for f in fields(PairMatches)} | {"timings": timings},
@@ -293,11 +294,13 @@ def sample_depth(depth: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
 
 
 def estimate_pose(
-    kpts0: np.ndarray, kpts1: np.ndarray, decoded: DecodedPair, settings: PipelineSettings
+    kpts0: np.ndarray, kpts1: np.ndarray, decoded: DecodedPair, settings: PipelineSettings,
+    depth_at_kpts0: Optional[np.ndarray] = None,
 ) -> tuple[Optional[PoseEstimate], Optional[Problem]]:
     """Relative pose of the pair from raw-pixel matches (N, 2), (N, 2): undistorted with the
     pair's camera models, then metric by PnP when depth0 is there, else the essential matrix
-    (stfm_core.pose, which also gives the covariance); or (None, why not)."""
+    (stfm_core.pose, which also gives the covariance); or (None, why not). ``depth_at_kpts0``
+    (N,): depth0 already sampled at kpts0 (the pipeline has it from matching); sampled here if None."""
     if decoded.camera_problem is not None:
         return None, decoded.camera_problem
     missing = [name for name, K in (("camera_info0", decoded.K0), ("camera_info1", decoded.K1)) if K is None]
@@ -311,7 +314,8 @@ def estimate_pose(
     metric = decoded.depth0 is not None
     if decoded.depth0 is not None:
         # Depth is registered to the raw image: looked up at the raw keypoints.
-        depth_at_kpts0 = sample_depth(decoded.depth0, kpts0)
+        if depth_at_kpts0 is None:
+            depth_at_kpts0 = sample_depth(decoded.depth0, kpts0)
         pose = pnp_pose(undistorted0, undistorted1, depth_at_kpts0, camera0.K, camera1.K,
                         thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence)
     else:
