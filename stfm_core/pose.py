@@ -8,12 +8,24 @@ Covariance model (what ``EstimatedPose.covariance`` means):
     * The pose is refined by Gauss-Newton on the inliers (Sampson errors for the essential
       matrix, reprojection errors for PnP); J (n, p) is the residual Jacobian in pixels.
     * The matcher's error per match has an independent part, of variance sigma^2 estimated from
-      the inlier residuals (median-based, floored at MIN_PIXEL_STD), and a part shared by all
-      matches of a pair (blur, resampling, a texture bias), of standard deviation
-      SYSTEMATIC_PIXEL_STD. The shared part does not average out over n matches, so the
-      parameter covariance is ``(sigma^2 + n * SYSTEMATIC_PIXEL_STD^2) * (J^T J)^-1``.
-      SYSTEMATIC_PIXEL_STD is the one calibrated constant (`scripts/eval_covariance.py`, on the
-      held-out synthetic set only).
+      the inlier residuals (median-based, floored at MIN_PIXEL_STD), and a part shared by the
+      matches of one small region (its errors come from the same texture and the same coarse
+      features): the matches are binned into cells of 1/SHARED_ERROR_CELLS of their extent
+      (16 px at 640 px, two of the matcher's coarse cells: on held-out synthetic ground truth the
+      match errors correlate at 0.26 below 9 px, 0.09 at 9-17 px and < 0.02 beyond), and each
+      cell's matches share an error of std c. The shared part averages out over cells, not over
+      matches: with H = J^T J and S_b the sum of the Jacobian rows of cell b, the parameter
+      covariance is ``sigma^2 H^-1 + c^2 H^-1 (sum_b S_b^T S_b) H^-1``.
+    * c is calibrated per residual type, because the two measure the match error differently (a
+      Sampson error is its 1-D component across the epipolar line, a reprojection error both
+      components): SYSTEMATIC_SAMPSON_STD for the essential matrix, SYSTEMATIC_PIXEL_STD for
+      reprojections (PnP, rotation only). Both are fitted by `scripts/eval_covariance.py
+      --calibrate` on held-out synthetic pairs at 640x480, the resolution users run, and never on
+      the real sets. They are effective values, not measured match errors (those are ~1 px per
+      axis on that ground truth, about twice what the inlier residuals show, since RANSAC keeps
+      the matches with small residuals): the pose errors are larger than the inlier residuals
+      explain, and c is what makes them calibrated on the synthetic pairs, so it also carries
+      error sources the model does not name.
     * Published as ROS reads PoseWithCovariance: (x, y, z, rot x, rot y, rot z) of the pose of
       camera 1 in camera 0's frame, position and rotation perturbations about camera 0's axes.
     * Essential matrix (no depth): the translation is a unit direction. Its 3x3 block is the
@@ -43,9 +55,11 @@ __all__ = [
     "EstimatedPose",
     "UNOBSERVED_VARIANCE",
     "SYSTEMATIC_PIXEL_STD",
+    "SYSTEMATIC_SAMPSON_STD",
     "MIN_PIXEL_STD",
     "essential_pose",
     "pnp_pose",
+    "pnp_covariance",
     "refine_essential",
     "sampson_residuals",
     "essential_covariance",
@@ -58,6 +72,7 @@ __all__ = [
     "so3_exp",
     "so3_log",
     "pixel_variance",
+    "parameter_covariance",
 ]
 
 # Variance (squared units) of pose components the measurements do not determine at all: large
@@ -67,9 +82,13 @@ UNOBSERVED_VARIANCE = 1e6
 # magnitude is not observed).
 # px; floor on the independent noise estimate (exact synthetic matches would give 0).
 MIN_PIXEL_STD = 0.25
-# px; error shared by all matches of a pair (see the module docstring). Calibrated on the
-# held-out synthetic set with scripts/eval_covariance.py (--calibrate); never on the real sets.
-SYSTEMATIC_PIXEL_STD = 0.33
+# px; error shared by the matches of one cell (see the module docstring), for reprojection and
+# for Sampson residuals. Calibrated on held-out synthetic pairs at 640x480 with
+# scripts/eval_covariance.py --calibrate; never on the real sets.
+SYSTEMATIC_PIXEL_STD = 3.44
+SYSTEMATIC_SAMPSON_STD = 3.99
+# Cells per side of the matches' extent over which the shared error is binned.
+SHARED_ERROR_CELLS = 40
 # A chi-square with 1 / 2 degrees of freedom has median 0.4549 / 2 ln 2: median(r^2) divided by
 # it estimates the per-axis pixel variance robustly (outliers left by RANSAC barely move it).
 MEDIAN_CHI2_1 = 0.454936
@@ -117,9 +136,29 @@ def pixel_variance(residuals: np.ndarray) -> float:
     return max(variance, MIN_PIXEL_STD**2)
 
 
-def _noise_scale(variance: float, num_matches: int) -> float:
-    """The factor on ``(J^T J)^-1``: independent noise plus the shared (systematic) part."""
-    return variance + num_matches * SYSTEMATIC_PIXEL_STD**2
+def parameter_covariance(J: np.ndarray, keypoints: np.ndarray, variance: float, systematic_std: float) -> np.ndarray:
+    """(p, p) covariance of the parameters of a least-squares fit under the noise model of the
+    module docstring.
+
+    J: residual Jacobian, (M, p) for scalar residuals (Sampson) or (M, k, p) for k-vector ones
+    (reprojection); keypoints: (M, 2) pixel position of each residual (binned into the cells of
+    the shared error); variance: independent per-axis pixel variance; systematic_std: the shared
+    error per cell, px (SYSTEMATIC_SAMPSON_STD or SYSTEMATIC_PIXEL_STD).
+    """
+    J = np.asarray(J, np.float64)
+    rows = J if J.ndim == 3 else J[:, None, :]
+    covariance = _inverse_information(np.einsum("mki,mkj->ij", rows, rows))
+    if systematic_std == 0 or len(rows) == 0 or np.any(np.diag(covariance) >= UNOBSERVED_VARIANCE):
+        return covariance * variance
+    k = np.asarray(keypoints, np.float64)
+    cell = max(float(np.ptp(k[:, 0])), float(np.ptp(k[:, 1])), 1e-9) / SHARED_ERROR_CELLS
+    ix = np.floor((k - k.min(axis=0)) / cell).astype(np.int64)
+    _, cell_of = np.unique(ix[:, 0] * (SHARED_ERROR_CELLS + 1) + ix[:, 1], return_inverse=True)
+    sums = np.zeros((int(cell_of.max()) + 1, *rows.shape[1:]))
+    np.add.at(sums, cell_of.ravel(), rows)
+    shared = covariance @ np.einsum("bki,bkj->ij", sums, sums) @ covariance
+    out = variance * covariance + systematic_std**2 * shared
+    return np.clip(0.5 * (out + out.T), -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
 
 
 def _inverse_information(information: np.ndarray) -> np.ndarray:
@@ -242,7 +281,6 @@ def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t:
                          K1: np.ndarray) -> tuple[np.ndarray, float]:
     """((6, 6) published covariance, residual std px) of a unit-translation pose from its inlier
     matches (N, 2), (N, 2); see the module docstring for the model and the convention."""
-    n = len(kpts0)
     B = direction_basis(t)
     residuals = sampson_residuals(kpts0, kpts1, R, t, K0, K1)
     variance = pixel_variance(residuals)
@@ -251,7 +289,7 @@ def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t:
         return sampson_residuals(kpts0, kpts1, *_essential_perturbed(R, t, B, theta), K0, K1)
 
     J = _numeric_jacobian(perturbed, 5)
-    theta_covariance = _inverse_information(J.T @ J) * _noise_scale(variance, n)
+    theta_covariance = parameter_covariance(J, kpts0, variance, SYSTEMATIC_SAMPSON_STD)
     T_1in0 = se3_inverse(make_se3(R, t))
 
     def published(theta: np.ndarray) -> np.ndarray:
@@ -318,8 +356,7 @@ def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.nda
     J = _projection_jacobian(points1, K1) @ np.concatenate(
         [np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), np.stack([skew(p) for p in points1])], axis=2)
     variance = pixel_variance(_project(points1, K1) - pixels1)
-    information = np.einsum("mki,mkj->ij", J, J)
-    return _inverse_information(information) * _noise_scale(variance, len(points1)), float(np.sqrt(variance))
+    return parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD), float(np.sqrt(variance))
 
 
 def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
@@ -330,7 +367,7 @@ def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) 
         return covariance
     J = _projection_jacobian(rays1, K1) @ np.stack([skew(p) for p in rays1])
     variance = pixel_variance(_project(rays1, K1) - pixels1)
-    covariance[3:, 3:] = _inverse_information(np.einsum("mki,mkj->ij", J, J)) * _noise_scale(variance, len(rays1))
+    covariance[3:, 3:] = parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD)
     return covariance
 
 
@@ -357,13 +394,20 @@ def pnp_pose(kpts0: np.ndarray, kpts1: np.ndarray, depth_at_kpts0: np.ndarray, K
                                  depth_at_kpts0=depth_at_kpts0)
     if relative is None:
         return None
+    covariance, std = pnp_covariance(relative, kpts0, kpts1, depth_at_kpts0, K0, K1)
+    return EstimatedPose(relative, metric=True, covariance=covariance, residual_std_px=std)
+
+
+def pnp_covariance(relative: RelativePose, kpts0: np.ndarray, kpts1: np.ndarray, depth_at_kpts0: np.ndarray,
+                   K0: np.ndarray, K1: np.ndarray) -> tuple[np.ndarray, float]:
+    """((6, 6) published covariance, residual std px) of a PnP pose from its inliers among the
+    matches (N, 2), (N, 2) with image-0 depths (N,)."""
     k0 = np.asarray(kpts0, np.float64)[relative.inliers]
     z = np.asarray(depth_at_kpts0, np.float64)[relative.inliers]
     rays = np.concatenate([normalize_keypoints(k0, K0), np.ones((len(k0), 1))], axis=1)
     points1 = (rays * z[:, None]) @ relative.R.T + relative.t
     right, std = reprojection_covariance(points1, np.asarray(kpts1, np.float64)[relative.inliers], K1)
-    covariance = covariance_in_parent_axes(se3_inverse(relative.T_0to1), right)
-    return EstimatedPose(relative, metric=True, covariance=covariance, residual_std_px=std)
+    return covariance_in_parent_axes(se3_inverse(relative.T_0to1), right), std
 
 
 def mark_magnitude_unknown(covariance: np.ndarray, translation: np.ndarray) -> np.ndarray:

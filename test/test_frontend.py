@@ -18,6 +18,7 @@ import torch
 from sensor_msgs.msg import CameraInfo
 
 import stfm_core.frontend
+import stfm_core.pose
 from stfm_core import InputError, Matcher, MatchResult
 from stfm_core.camera import CameraModel
 from stfm_core.data.sequence import StereoFrame, render_sequence
@@ -31,7 +32,14 @@ from stfm_core.frontend import (
     TrackingStatus,
     covariance_in_parent_axes,
 )
-from stfm_core.frontend.motion import backproject, project
+from stfm_core.frontend.motion import backproject, estimate_motion, project, triangulate
+from stfm_core.frontend.uncertainty import (
+    DepthErrors,
+    chain_covariance,
+    keyframe_depth_errors,
+    transferred_depths,
+    triangulated_depths,
+)
 from stfm_core.geometry import rotation_angle_deg, se3_inverse
 from stfm_ros.conversions import numpy_to_image
 from stfm_ros.frontend_pipeline import FrameMessages, FrontEndPipeline
@@ -450,3 +458,135 @@ def test_published_covariance_says_scale_free(small_sequence: list[StereoFrame])
             published = published_covariance(r.T_world_camera, r.world_covariance, r.metric_scale)
             assert magnitude_unknown(published, r.T_world_camera[:3, 3]) is (not depth)
             np.testing.assert_allclose(published, published.T)
+
+
+
+# ---------------------------------------------------------------------------------------------
+# Covariances of PnP on triangulated depths (stfm_core.frontend.uncertainty)
+
+FOCAL_PX = 500.0
+K_VGA = np.array([[FOCAL_PX, 0.0, 320.0], [0.0, FOCAL_PX, 240.0], [0.0, 0.0, 1.0]])
+# The pair's (keyframe in previous keyframe) error: 2 mm, 1 mrad per axis, some correlation.
+PAIR_COVARIANCE = np.diag([2e-3, 2e-3, 2e-3, 1e-3, 1e-3, 1e-3]) ** 2
+PAIR_COVARIANCE[0, 4] = PAIR_COVARIANCE[4, 0] = 0.5 * 2e-3 * 1e-3
+
+
+def _pose(rotation: Sequence[float] | np.ndarray, translation: Sequence[float] | np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rotation, np.float64))[0]
+    T[:3, 3] = translation
+    return T
+
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    """SE(3) exp of (translation, rotation), to first order in the translation (errors are small)."""
+    return _pose(xi[3:], xi[:3])
+
+
+def _scene(rng: np.random.Generator, n: int = 300) -> np.ndarray:
+    """(n, 3) points in front of the first camera, 2-5 m deep, filling a 640x480 view."""
+    z = rng.uniform(2.0, 5.0, n)
+    uv = rng.uniform([20, 20], [620, 460], (n, 2))
+    return backproject(uv, z, K_VGA)
+
+
+def _draw(points_w: np.ndarray, cameras: Sequence[np.ndarray], pixel_std: float,
+          rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """One noisy draw of scale-free tracking, as `FrontEnd` does it, along camera poses
+    (T_world_camera, the world = camera 0 at the identity): the pair (0, cameras[0]) with a pose
+    error drawn from PAIR_COVARIANCE; depths triangulated in cameras[0] from noisy pixels with
+    that pose; every further camera tracked by PnP on the current keyframe's depths, all but the
+    last becoming the next keyframe (their depths carried over). Returns the errors of the last
+    camera's relative and world poses with their predicted covariances, the world covariance had
+    the chain taken its links as independent, and the relative covariance of depths taken as exact."""
+    def pixels(T_w_cam: np.ndarray) -> np.ndarray:
+        T = se3_inverse(T_w_cam)
+        return project(points_w @ T[:3, :3].T + T[:3, 3], K_VGA) + rng.normal(0.0, pixel_std, (len(points_w), 2))
+
+    u0, u_key = pixels(np.eye(4)), pixels(cameras[0])
+    T_wk_hat = cameras[0] @ _exp(-rng.multivariate_normal(np.zeros(6), PAIR_COVARIANCE))  # truth = estimate exp(delta)
+    T_0k_hat = se3_inverse(T_wk_hat)
+    X0 = triangulate(u0, u_key, T_0k_hat, K_VGA, K_VGA, 0.5)
+    depth = X0 @ T_0k_hat[2, :3] + T_0k_hat[2, 3]
+    var_z, G = triangulated_depths(u0, u_key, T_0k_hat, K_VGA, K_VGA, pixel_std**2)
+    none = DepthErrors(np.zeros(len(u0)), np.zeros((len(u0), 0)))
+    errors, cross = keyframe_depth_errors(np.zeros(len(u0)), none, G, np.zeros((6, 0)), PAIR_COVARIANCE,
+                                          np.zeros((6, 0)), var_z)
+    world_k, independent_k = PAIR_COVARIANCE, PAIR_COVARIANCE
+    out: dict[str, np.ndarray] = {}
+    for n, T_w_cam in enumerate(cameras[1:], start=2):
+        u = pixels(T_w_cam)
+        motion = estimate_motion(u_key, u, depth, K_VGA, K_VGA, (480, 640), True, FrontEndConfig(), errors)
+        exact = estimate_motion(u_key, u, depth, K_VGA, K_VGA, (480, 640), True, FrontEndConfig())
+        assert motion is not None and exact is not None and motion.sensitivity is not None
+        T_kc = se3_inverse(motion.T_0to1)
+        world, frame_cross = chain_covariance(T_kc, world_k, cross, motion.covariance, motion.sensitivity)
+        independent, _ = chain_covariance(T_kc, independent_k, np.zeros_like(cross), motion.covariance,
+                                          motion.sensitivity)
+        out = {"relative error": right_error(T_kc, se3_inverse(cameras[n - 2]) @ T_w_cam),
+               "relative covariance": motion.covariance, "exact-depth covariance": exact.covariance,
+               "world error": right_error(T_wk_hat @ T_kc, T_w_cam), "world covariance": world,
+               "independent world covariance": independent,
+               "inlier fraction": np.array(motion.num_inliers / len(u0))}
+        if n < len(cameras):  # the frame becomes the keyframe: FrontEnd._promote
+            depth, along_ray, G = transferred_depths(backproject(u_key, depth, K_VGA), motion.T_0to1)
+            errors, cross = keyframe_depth_errors(along_ray, errors, G, motion.sensitivity, motion.covariance,
+                                                  frame_cross, np.zeros(len(depth)))
+            u_key, T_wk_hat, world_k, independent_k = u, T_wk_hat @ T_kc, world, independent
+    return out
+
+
+def right_error(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """(6,) xi with T_gt = T_est exp(xi) to first order (translation, rotation), the covariances' convention."""
+    R = T_est[:3, :3]
+    return np.concatenate([R.T @ (T_gt[:3, 3] - T_est[:3, 3]), cv2.Rodrigues(R.T @ T_gt[:3, :3])[0].ravel()])
+
+
+KEYFRAME_1 = _pose([0.0, -0.02, 0.0], [0.1, 0.0, 0.0])
+BEYOND = _pose([0.01, -0.04, 0.0], [0.2, 0.02, 0.05])  # two baselines on
+BACK = _pose([0.0, 0.01, 0.0], [-0.02, 0.01, 0.0])  # back past the first camera
+FURTHER = _pose([0.01, -0.07, 0.0], [0.3, 0.03, 0.08])
+
+
+@pytest.mark.parametrize("path", ["beyond", "back", "two keyframes on"])
+def test_pnp_on_triangulated_depths_covariance_matches_monte_carlo(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Known answer: pixel noise of known std on all matches and a pair pose error drawn from its
+    covariance; the spread of the PnP pose of a frame tracked on the triangulated depths (and of
+    its world pose, the keyframes' errors included) matches the predicted covariance per axis
+    within a factor 1.5 -- for a frame beyond the keyframe, one that went back past the first
+    camera (where the errors of keyframe and frame cancel), and one tracked on depths carried on
+    to a second keyframe. The matcher's shared error is switched off (SYSTEMATIC_PIXEL_STD 0):
+    this noise has none."""
+    monkeypatch.setattr(stfm_core.pose, "SYSTEMATIC_PIXEL_STD", 0.0)
+    rng = np.random.default_rng(0)
+    points_w = _scene(rng)
+    cameras = {"beyond": [KEYFRAME_1, BEYOND], "back": [KEYFRAME_1, BACK],
+               "two keyframes on": [KEYFRAME_1, BEYOND, FURTHER]}[path]
+    draws = [_draw(points_w, cameras, 0.3, rng) for _ in range(200)]
+    assert min(d["inlier fraction"] for d in draws) > 0.8, "RANSAC outliers would trim the error distribution"
+
+    def ratio(error: str, covariance: str) -> np.ndarray:
+        """Empirical / predicted sigma per axis."""
+        empirical = np.array([d[error] for d in draws]).std(axis=0)
+        return empirical / np.sqrt(np.mean([np.diag(d[covariance]) for d in draws], axis=0))
+
+    for kind in ("relative", "world"):
+        r = ratio(f"{kind} error", f"{kind} covariance")
+        assert np.all((r > 1 / 1.5) & (r < 1.5)), f"{kind}: empirical / predicted sigma {r.round(2)}"
+    # The test has teeth: depths taken as exact (the old model) are too confident.
+    too_confident = ratio("relative error", "exact-depth covariance")
+    assert np.sum(too_confident > 1.5) >= 2 and np.max(too_confident) > 2.5, too_confident.round(2)
+    if path == "back":  # and the chain's links are not independent
+        assert np.min(ratio("world error", "independent world covariance")) < 0.5
+
+
+def test_narrow_baseline_gives_a_larger_covariance_than_a_wide_one() -> None:
+    """The same frame tracked on depths triangulated over a 3 cm and over a 15 cm baseline (same
+    pair error, same pixel noise): the narrow baseline's depths are worse, so is the pose."""
+    rng = np.random.default_rng(1)
+    points_w = _scene(rng)
+    sigma = {}
+    for baseline in (0.03, 0.15):
+        draw = _draw(points_w, [_pose([0.0, -0.01, 0.0], [baseline, 0.0, 0.0]), BEYOND], 0.3, np.random.default_rng(2))
+        sigma[baseline] = np.sqrt(np.diag(draw["relative covariance"]))
+    assert np.all(sigma[0.03] > 2.0 * sigma[0.15]), (sigma[0.03] / sigma[0.15]).round(2)

@@ -233,7 +233,7 @@ def test_pose_covariance_matches_the_spread_of_the_errors(monkeypatch: pytest.Mo
     group; the translation block marks the magnitude unknown along the unit direction."""
     from stfm_core import pose as P
 
-    monkeypatch.setattr(P, "SYSTEMATIC_PIXEL_STD", 0.0)
+    monkeypatch.setattr(P, "SYSTEMATIC_SAMPSON_STD", 0.0)
     rotation_z, direction_z = [], []
     for seed in range(40):
         _, p0, p1, T = _scene(150, seed=seed)
@@ -258,7 +258,7 @@ def test_pose_covariance_grows_with_the_shared_error() -> None:
     _, p0, p1, _ = _scene(300, seed=1)
     est = P.essential_pose(p0, p1, K, K, 1.0)
     assert est is not None
-    # exact matches: the noise floor MIN_PIXEL_STD plus n x SYSTEMATIC_PIXEL_STD^2, not zero
+    # exact matches: the noise floor MIN_PIXEL_STD plus n x SYSTEMATIC_SAMPSON_STD^2, not zero
     assert est.residual_std_px == pytest.approx(P.MIN_PIXEL_STD)
     assert np.all(np.sqrt(np.diag(est.covariance)[3:]) > np.deg2rad(0.005))
 

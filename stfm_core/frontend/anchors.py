@@ -21,12 +21,15 @@ import numpy as np
 class Observations:
     """Which tracks N keyframe keypoints observed: ids (N,) int64; offset (N, 2) from each
     keypoint to its track's point in the keyframe; age (N,) int32 after this observation; depth
-    (N,) of the track's point in the keyframe (NaN unknown); num_new: tracks that started here."""
+    (N,) of the track's point in the keyframe (NaN unknown), with its depth_variance (N,) and
+    depth_factor (N, r) (`AnchorSet`); num_new: tracks that started here."""
 
     ids: np.ndarray
     offset: np.ndarray
     age: np.ndarray
     depth: np.ndarray
+    depth_variance: np.ndarray
+    depth_factor: np.ndarray
     num_new: int
 
 
@@ -37,6 +40,8 @@ class AnchorSet:
     key: (M, 2) keyframe pixel whose matches observe the track (the claiming keypoint);
     offset: (M, 2) from the key to the track's point in the keyframe (0 unless carried);
     ids: (M,) int64; depth: (M,) depth of the track's point in the keyframe camera, NaN unknown;
+    depth_variance: (M,) its independent variance and depth_factor: (M, r) its shared error per
+    unit source (`stfm_core.frontend.uncertainty.DepthErrors`; zero for sensor depth);
     age: (M,) int32 frames that observed the track; claimed: (M,) bool, True once a keyframe
     keypoint owns the anchor (then only that same keypoint continues it).
     """
@@ -45,6 +50,8 @@ class AnchorSet:
     offset: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     depth: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    depth_variance: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    depth_factor: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     age: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     claimed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
@@ -52,12 +59,16 @@ class AnchorSet:
         return int(self.ids.shape[0])
 
     @staticmethod
-    def carried(points: np.ndarray, ids: np.ndarray, depth: np.ndarray, age: np.ndarray) -> "AnchorSet":
+    def carried(points: np.ndarray, ids: np.ndarray, depth: np.ndarray, depth_variance: np.ndarray,
+                depth_factor: np.ndarray, age: np.ndarray) -> "AnchorSet":
         """Unclaimed anchors of a new keyframe from the tracks it observed: points (M, 2)
-        keyframe pixels, ids (M,), depth (M,) NaN unknown, age (M,)."""
+        keyframe pixels, ids (M,), depth (M,) NaN unknown, depth_variance (M,), depth_factor
+        (M, r), age (M,)."""
         points = np.asarray(points, np.float64).reshape(-1, 2)
         return AnchorSet(points.copy(), np.zeros_like(points), np.asarray(ids, np.int64),
-                         np.asarray(depth, np.float64), np.asarray(age, np.int32), np.zeros(len(points), bool))
+                         np.asarray(depth, np.float64), np.asarray(depth_variance, np.float64),
+                         np.asarray(depth_factor, np.float64).reshape(len(points), -1), np.asarray(age, np.int32),
+                         np.zeros(len(points), bool))
 
     def lookup(self, keypoints: np.ndarray, same_point_px: float, carry_radius_px: float) -> np.ndarray:
         """(N,) index of the anchor each keyframe keypoint (N, 2) observes, -1 for none.
@@ -85,7 +96,8 @@ class AnchorSet:
         """Record one frame's verified observations through keyframe keypoints (N, 2).
 
         found: (N,) from `lookup` (-1 = a new track starting at the keypoint, numbered from
-        ``next_id`` on); depth: (N,) keyframe depth at the keypoints (NaN unknown), kept for new tracks.
+        ``next_id`` on); depth: (N,) keyframe depth at the keypoints (NaN unknown), kept for new
+        tracks (as exact: sensor depth).
         """
         keypoints = np.asarray(keypoints, np.float64).reshape(-1, 2)
         found = np.asarray(found, np.int64)
@@ -103,10 +115,13 @@ class AnchorSet:
         self.offset = np.concatenate([self.offset, np.zeros((num_new, 2))])
         self.ids = np.concatenate([self.ids, new_ids])
         self.depth = np.concatenate([self.depth, np.asarray(depth, np.float64)[new]])
+        self.depth_variance = np.concatenate([self.depth_variance, np.zeros(num_new)])
+        self.depth_factor = np.concatenate([self.depth_factor, np.zeros((num_new, self.depth_factor.shape[1]))])
         self.age = np.concatenate([self.age, np.ones(num_new, np.int32)])
         self.claimed = np.concatenate([self.claimed, np.ones(num_new, bool)])
         index = np.empty(len(found), np.int64)
         index[old] = at
         index[new] = np.arange(len(self) - num_new, len(self))
         return Observations(ids=self.ids[index], offset=self.offset[index], age=self.age[index],
-                            depth=self.depth[index], num_new=num_new)
+                            depth=self.depth[index], depth_variance=self.depth_variance[index],
+                            depth_factor=self.depth_factor[index], num_new=num_new)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
@@ -12,15 +12,15 @@ from stfm_core.camera import CameraModel
 from stfm_core.errors import InputError
 from stfm_core.frontend.anchors import AnchorSet
 from stfm_core.frontend.config import FrontEndConfig
-from stfm_core.frontend.motion import (
-    MotionEstimate,
-    backproject,
-    compose_covariance,
-    estimate_motion,
-    transfer_offsets,
-    triangulate,
-)
+from stfm_core.frontend.motion import MotionEstimate, backproject, estimate_motion, transfer_offsets, triangulate
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, FrameResult, TrackingStatus, Tracks
+from stfm_core.frontend.uncertainty import (
+    DepthErrors,
+    chain_covariance,
+    keyframe_depth_errors,
+    transferred_depths,
+    triangulated_depths,
+)
 from stfm_core.geometry import first_occurrences, normalize_keypoints, se3_inverse
 from stfm_core.matchers import PairMatcher
 from stfm_core.preprocess import check_depth, check_image
@@ -45,6 +45,8 @@ class _Keyframe:
 
     depth: the sensor depth of a metric segment's keyframe (None in scale-free segments, where
     only anchors carried from the previous keyframe have a triangulated depth).
+    cross: (6, r) ``cov(world error, w)`` with the sources w of the shared error of the anchors'
+    depths (`stfm_core.frontend.uncertainty`); r = 0 for a segment's first keyframe.
     """
 
     frame: _Frame
@@ -52,6 +54,7 @@ class _Keyframe:
     covariance: np.ndarray  # (6, 6) of T_world, as FrameResult.world_covariance
     anchors: AnchorSet
     depth: Optional[np.ndarray]
+    cross: np.ndarray = field(default_factory=lambda: np.zeros((6, 0)))
     best_inliers: int = 0
 
     @property
@@ -202,8 +205,14 @@ class FrontEnd:
         depth0[carried] = keyframe.anchors.depth[found[carried]]
         if len(matches) < cfg.min_matches:
             return found, depth0, None
+        anchors = keyframe.anchors
+        variance, factor = np.zeros(len(matches)), np.zeros((len(matches), keyframe.cross.shape[1]))
+        variance[carried] = anchors.depth_variance[found[carried]]
+        factor[carried] = anchors.depth_factor[found[carried]]
+        # Sensor depth is taken as exact (the reprojection model); carried depths are not.
+        errors = DepthErrors(variance, factor) if carried.any() else None
         motion = estimate_motion(matches.kpts0, matches.kpts1, depth0, keyframe.frame.K, frame.K,
-                                 keyframe.frame.image.shape[:2], keyframe.has_depth, cfg)
+                                 keyframe.frame.image.shape[:2], keyframe.has_depth, cfg, errors)
         return found, depth0, motion
 
     def _track(self, frame: _Frame) -> FrameResult:
@@ -267,11 +276,16 @@ class FrontEnd:
         pixels1 = kpts1 + transfer_offsets(seen.offset, kpts0, R, K0, frame.K)
         raw_points0 = keyframe.frame.camera.distort(points0)
         raw_pixels1 = frame.camera.distort(pixels1)
-        depth_points0 = sample_depth(keyframe.depth, raw_points0)
-        depth_points0 = np.where(np.isnan(depth_points0), seen.depth, depth_points0)
+        sensor_depth = sample_depth(keyframe.depth, raw_points0)
+        from_sensor = np.isfinite(sensor_depth)
+        depth_points0 = np.where(from_sensor, sensor_depth, seen.depth)
+        errors0 = DepthErrors(np.where(from_sensor, 0.0, seen.depth_variance),
+                              np.where(from_sensor[:, None], 0.0, seen.depth_factor))
         T_keyframe_camera = se3_inverse(motion.T_0to1)
         self._pose = keyframe.T_world @ T_keyframe_camera
-        world_covariance = compose_covariance(T_keyframe_camera, keyframe.covariance, motion.covariance)
+        sensitivity = motion.sensitivity if motion.sensitivity is not None else np.zeros_like(keyframe.cross)
+        world_covariance, cross = chain_covariance(T_keyframe_camera, keyframe.covariance, keyframe.cross,
+                                                   motion.covariance, sensitivity)
         tracks = Tracks(
             ids=seen.ids, pixels=raw_pixels1.astype(np.float32), normalized=normalize_keypoints(pixels1, frame.K),
             confidence=matches.confidence[inl].astype(np.float32), keyframe_pixels=raw_points0.astype(np.float32),
@@ -279,7 +293,8 @@ class FrontEnd:
             velocity=self._velocity(seen.ids, raw_pixels1, frame.stamp), age=seen.age)
         promote = self._should_promote(keyframe, motion)
         if promote:
-            self._keyframe = self._promote(frame, points0, pixels1, tracks, depth_points0, motion, K0, world_covariance)
+            self._keyframe = self._promote(frame, points0, pixels1, tracks, depth_points0, errors0, motion, K0,
+                                           world_covariance, cross, sensitivity)
         return FrameResult(
             stamp=frame.stamp, frame_index=frame.index, status=motion.status, tracks=tracks,
             keyframe_index=keyframe.frame.index, keyframe_stamp=keyframe.frame.stamp,
@@ -310,14 +325,28 @@ class FrontEnd:
                 or motion.parallax_px > cfg.keyframe_max_parallax_px)
 
     def _promote(self, frame: _Frame, points0: np.ndarray, pixels1: np.ndarray, tracks: Tracks, depth0: np.ndarray,
-                 motion: MotionEstimate, K0: np.ndarray, world_covariance: np.ndarray) -> _Keyframe:
+                 errors0: DepthErrors, motion: MotionEstimate, K0: np.ndarray, world_covariance: np.ndarray,
+                 cross: np.ndarray, sensitivity: np.ndarray) -> _Keyframe:
         """The frame as the new keyframe, carrying its tracks (points0 in the old keyframe, pixels1
-        here, depth0 in the old keyframe) with their depth in its camera: transformed where known,
-        else triangulated from the two views."""
-        R, t = motion.T_0to1[:3, :3], motion.T_0to1[:3, 3]
+        here, depth0 with its errors0 in the old keyframe) with their depth in its camera:
+        transformed where known, else triangulated from the two views; and how uncertain those
+        depths are (`stfm_core.frontend.uncertainty`: this frame's pose error, covariance
+        ``motion.covariance``, sensitivity to the old keyframe's sources, ``cross`` = cov(world
+        error, those sources), moves them all)."""
         X0 = backproject(points0, depth0, K0)
         unknown = ~np.isfinite(depth0)
         X0[unknown] = triangulate(points0[unknown], pixels1[unknown], motion.T_0to1, K0, frame.K,
                                   self.config.min_triangulation_deg)
-        anchors = AnchorSet.carried(pixels1, tracks.ids, (X0 @ R.T + t)[:, 2], tracks.age)
-        return _Keyframe(frame, self._pose.copy(), world_covariance, anchors, frame.depth if self._metric else None)
+        depth1, along_ray, G = transferred_depths(X0, motion.T_0to1)
+        triangulated_variance = np.zeros(len(depth1))
+        triangulated_variance[unknown], G[unknown] = triangulated_depths(
+            points0[unknown], pixels1[unknown], motion.T_0to1, K0, frame.K, motion.pixel_std**2)
+        along_ray[unknown] = 0.0
+        unusable = ~np.isfinite(depth1)  # no depth: nothing to be uncertain about
+        along_ray[unusable], G[unusable], triangulated_variance[unusable] = 0.0, 0.0, 0.0
+        old = DepthErrors(np.where(unusable, 0.0, errors0.variance), np.where(unusable[:, None], 0.0, errors0.factor))
+        errors, keyframe_cross = keyframe_depth_errors(along_ray, old, G, sensitivity, motion.covariance, cross,
+                                                       triangulated_variance)
+        anchors = AnchorSet.carried(pixels1, tracks.ids, depth1, errors.variance, errors.factor, tracks.age)
+        return _Keyframe(frame, self._pose.copy(), world_covariance, anchors, frame.depth if self._metric else None,
+                         cross=keyframe_cross)

@@ -3,7 +3,8 @@
 Convention as in `stfm_core.geometry`: ``T_0to1`` maps keyframe (0) coordinates to frame (1)
 coordinates, ``X1 = R @ X0 + t``. Covariances are of the frame's pose in the keyframe,
 ``T_keyframe_camera = inv(T_0to1)``, under a right perturbation ``T_hat @ exp(xi)`` with
-``xi = (translation, rotation)`` in the frame's camera axes.
+``xi = (translation, rotation)`` in the frame's camera axes. What uncertain (triangulated)
+keyframe depths add to a PnP covariance: `stfm_core.frontend.uncertainty`.
 """
 
 from __future__ import annotations
@@ -16,25 +17,25 @@ import numpy as np
 
 from stfm_core.frontend.config import FrontEndConfig
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
+from stfm_core.frontend.uncertainty import DepthErrors, pnp_depth_terms
 from stfm_core.geometry import (
     estimate_pose_pnp,
     make_se3,
     normalize_keypoints,
     rotation_angle_deg,
-    skew,
     symmetric_epipolar_distance,
 )
 from stfm_core.pose import (
     covariance_in_parent_axes,
     essential_pose,
     mark_magnitude_unknown,
+    pixel_variance,
     reprojection_covariance,
     rotation_covariance,
 )
 
-__all__ = ["MotionEstimate", "estimate_motion", "covariance_in_parent_axes", "published_covariance",
-           "compose_covariance", "adjoint",
-           "backproject", "project", "triangulate", "transfer_offsets", "fit_rotation", "rotation_parallax"]
+__all__ = ["MotionEstimate", "estimate_motion", "covariance_in_parent_axes", "published_covariance", "backproject",
+           "project", "triangulate", "transfer_offsets", "fit_rotation", "rotation_parallax"]
 
 MAX_ROTATION_DISAGREEMENT_DEG = 5.0
 
@@ -46,7 +47,9 @@ class MotionEstimate:
     T_0to1: (4, 4); inliers: (N,) bool; covariance: (6, 6), see the module docstring;
     translation_observed: False when only the rotation is determined (the translation is zero
     and its variance ``UNOBSERVED_VARIANCE``); parallax_px: median rotation-compensated parallax
-    of the matches (pixels).
+    of the matches (pixels); pixel_std: the independent per-match noise of the fit (pixels);
+    sensitivity: (6, r) ``S`` of `stfm_core.frontend.uncertainty`, how the pose error follows the
+    shared error sources of the keyframe's depths; None: it does not (no PnP on carried depths).
     """
 
     status: TrackingStatus
@@ -55,6 +58,8 @@ class MotionEstimate:
     covariance: np.ndarray
     translation_observed: bool
     parallax_px: float
+    pixel_std: float
+    sensitivity: Optional[np.ndarray] = None
 
     @property
     def num_inliers(self) -> int:
@@ -155,27 +160,6 @@ def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray, K0: np
     return X0
 
 
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """(6, 6) adjoint of a (4, 4) rigid transform for ``xi = (translation, rotation)``:
-    ``T exp(xi) T^-1 = exp(adjoint(T) @ xi)``."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[:3, 3:] = skew(t) @ R
-    A[3:, 3:] = R
-    return A
-
-
-def compose_covariance(T_keyframe_camera: np.ndarray, world_keyframe: np.ndarray,
-                       keyframe_camera: np.ndarray) -> np.ndarray:
-    """(6, 6) covariance of ``T_world_camera = T_world_keyframe @ T_keyframe_camera`` from the two
-    right-perturbation covariances (independent), to first order:
-    ``Ad(T_camera_keyframe) S_wk Ad(.)^T + S_kc``; capped at ``UNOBSERVED_VARIANCE``."""
-    A = adjoint(np.linalg.inv(T_keyframe_camera))
-    covariance = A @ world_keyframe @ A.T + keyframe_camera
-    return np.clip(0.5 * (covariance + covariance.T), -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
-
-
 def published_covariance(T_parent_child: np.ndarray, covariance: np.ndarray, metric_scale: bool) -> np.ndarray:
     """The (6, 6) covariance of a front-end pose as ROS messages carry it: about the parent's axes
     (`covariance_in_parent_axes`) and, for a scale-free segment (``metric_scale`` False), with
@@ -209,16 +193,18 @@ def _inlier_status(num_inliers: int, config: FrontEndConfig) -> TrackingStatus:
 
 
 def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                    image0_shape: tuple[int, int], keyframe_has_depth: bool,
-                    config: FrontEndConfig) -> Optional[MotionEstimate]:
+                    image0_shape: tuple[int, int], keyframe_has_depth: bool, config: FrontEndConfig,
+                    depth_errors: Optional[DepthErrors] = None) -> Optional[MotionEstimate]:
     """The frame's motion from N keyframe->frame matches, or None when tracking is lost.
 
     kpts0, kpts1: (N, 2) pixels (sorted by ascending confidence); depth0: (N,) keyframe depth at
     kpts0, NaN unknown; image0_shape: keyframe (H, W); keyframe_has_depth: whether the keyframe
-    knows any depth (then a two-view translation would be in a different, unknown scale).
+    knows any depth (then a two-view translation would be in a different, unknown scale);
+    depth_errors: how uncertain depth0 is (None: exact, as sensor depth is taken).
 
     * >= ``min_pnp_points`` depth-backed matches: PnP (metric, or in the segment's unit); matches
-      without depth are verified by their epipolar distance under that pose.
+      without depth are verified by their epipolar distance under that pose. The covariance is
+      the reprojection one plus what the depth errors add (`stfm_core.frontend.uncertainty`).
     * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
     * else the essential matrix: on a keyframe without any depth (a segment that has not
       initialised) its unit translation defines the segment's unit, if VALID; otherwise only
@@ -234,11 +220,20 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
             f = np.mean([K1[0, 0], K1[1, 1]])
             epipolar = symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
             inliers = has_depth | (no_depth & (epipolar <= 2.0 * (config.ransac_px / f) ** 2))
-            points1 = backproject(kpts0[has_depth], depth0[has_depth], K0) @ pose.R.T + pose.t
+            points0 = backproject(kpts0[has_depth], depth0[has_depth], K0)
+            points1 = points0 @ pose.R.T + pose.t
+            covariance, std = reprojection_covariance(points1, kpts1[has_depth], K1)
+            sensitivity = None
+            if depth_errors is not None:
+                rays1 = (points0 / depth0[has_depth, None]) @ pose.R.T
+                used = DepthErrors(depth_errors.variance[has_depth], depth_errors.factor[has_depth])
+                added, sensitivity = pnp_depth_terms(points1, rays1, used, K1)
+                covariance = covariance + added + sensitivity @ sensitivity.T
             return MotionEstimate(
                 status=_inlier_status(int(inliers.sum()), config), T_0to1=pose.T_0to1, inliers=inliers,
-                covariance=reprojection_covariance(points1, kpts1[has_depth], K1)[0], translation_observed=True,
-                parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], pose.R, K0, K1))))
+                covariance=covariance, translation_observed=True,
+                parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], pose.R, K0, K1))),
+                pixel_std=std, sensitivity=sensitivity)
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
     # The refined essential-matrix pose (its covariance is of another convention; recomputed below).
@@ -271,7 +266,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     assert estimated is not None
     covariance = _first_baseline_covariance(estimated.covariance, pose.T_0to1)
     return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
-                          translation_observed=True, parallax_px=parallax)
+                          translation_observed=True, parallax_px=parallax, pixel_std=estimated.residual_std_px)
 
 
 def _first_baseline_covariance(published: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
@@ -297,6 +292,7 @@ def _rotation_only(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.
     if inliers.sum() < config.min_matches:
         return None
     rays = np.concatenate([normalize_keypoints(kpts0[inliers], K0), np.ones((int(inliers.sum()), 1))], axis=1) @ R.T
+    std = float(np.sqrt(pixel_variance(project(rays, K1) - kpts1[inliers])))
     return MotionEstimate(status=status, T_0to1=make_se3(R, np.zeros(3)), inliers=inliers,
                           covariance=rotation_covariance(rays, kpts1[inliers], K1), translation_observed=False,
-                          parallax_px=parallax)
+                          parallax_px=parallax, pixel_std=std)

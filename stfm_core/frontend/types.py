@@ -78,14 +78,18 @@ class FrameResult:
         Units: squared metres (or squared segment units) and squared radians. Components the
         measurements do not fix carry ``UNOBSERVED_VARIANCE``; zeros for a segment's first frame
         (which is its own keyframe). Matching noise plus the matcher's shared error
-        (stfm_core.pose); a scale-free segment's first baseline also counts its unknown depths, but
-        PnP on depth takes the keyframe depths as exact (overconfident on triangulated depths).
+        (stfm_core.pose); a scale-free segment's first baseline also counts its unknown depths.
+        PnP on sensor depth takes the depths as exact; PnP on triangulated (carried) depths adds
+        their errors: each depth's own (pixel noise over its triangulation geometry) and the
+        error of the keyframe poses they were triangulated and carried with, which all depths
+        share (`stfm_core.frontend.uncertainty`).
     T_world_camera: accumulated odometry; the world is the first frame's camera. A LOST frame
         holds the last pose.
     world_covariance: (6, 6) of ``T_world_camera``, same convention: the keyframe's world
-        covariance carried through the relative pose plus ``covariance`` (first order, the two
-        taken as independent). ``UNOBSERVED_VARIANCE`` while LOST and for all later frames of a
-        segment that started after LOST (where the segment lies is unknown).
+        covariance carried through the relative pose plus ``covariance``, first order, with
+        their correlation where the relative pose was tracked on triangulated depths (the
+        keyframe's pose error also distorted those depths). ``UNOBSERVED_VARIANCE`` while LOST and
+        for all later frames of a segment that started after LOST (where the segment lies is unknown).
     metric_scale: True when translations are in metres (the segment started with depth);
         False: scale-free, in units of the segment's first baseline.
     segment: 0, plus one at each re-initialisation after LOST. Poses of different segments are

@@ -9,26 +9,39 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
-def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Optional[Tensor] = None,
+def elu_feature_map(x: Tensor) -> Tensor:
+    """elu(x) + 1 as exp(min(x, 0)) + max(x, 0): the same values to an ulp (exp instead of expm1 + 1) in
+    about 70 % of F.elu's time on CPU, and a contiguous result for strided views. Any shape. (Not in place:
+    exp keeps its output for the backward.)"""
+    return torch.exp(x.clamp(max=0)) + x.clamp(min=0)
+
+
+def linear_attention(q: Tensor, k: Tensor, v: Tensor, nhead: int, q_mask: Optional[Tensor] = None,
                      kv_mask: Optional[Tensor] = None, eps: float = 1e-6) -> Tensor:
     """Multi-head linear attention with the elu+1 feature map (Katharopoulos et al.).
 
-    q (B, L, H, D), k and v (B, S, H, D), masks (B, L) / (B, S) bool (True = valid) -> (B, L, H, D).
-    Values are divided by S before the sums and multiplied back after: the same numbers in exact
-    arithmetic, but the sums stay small in half precision.
+    q (B, L, C), k and v (B, S, C) with heads of C / nhead consecutive channels, masks (B, L) / (B, S)
+    bool (True = valid) -> (B, L, C). Values are divided by S before the sums and multiplied back after:
+    the same numbers in exact arithmetic, but the sums stay small in half precision.
+    All heads go through one (C, C) product per sample with the cross-head blocks zeroed instead of
+    one (D, D) product per head: the fine level has thousands of 25-long windows with D = 6, where the
+    per-head batched products and their transposed copies cost twice as much as this (the zeroed blocks
+    add exact zeros, so only the summation order differs from the per-head products).
     """
-    q = F.elu(q) + 1
-    k = F.elu(k) + 1
+    b, s, c = k.shape
+    head = torch.arange(c, device=q.device) // (c // nhead)  # head of each channel
+    q, k = elu_feature_map(q), elu_feature_map(k)
     if q_mask is not None:
-        q = q * q_mask[:, :, None, None]
+        q = q * q_mask[:, :, None]
     if kv_mask is not None:
-        k = k * kv_mask[:, :, None, None]
-        v = v * kv_mask[:, :, None, None]
-    length = v.shape[1]
-    q, k, v = q.transpose(1, 2), k.transpose(1, 2), (v / length).transpose(1, 2)  # (B, H, L|S, D) views
-    kv = k.transpose(2, 3) @ v  # (B, H, D, D)
-    z = 1.0 / ((q * k.sum(dim=2, keepdim=True)).sum(dim=3, keepdim=True) + eps)  # (B, H, L, 1)
-    return ((q @ kv) * (z * length)).transpose(1, 2)
+        k = k * kv_mask[:, :, None]
+        v = v * kv_mask[:, :, None]
+    kv = torch.bmm(k.transpose(1, 2), v / s)  # (B, C, C); the (D, D) diagonal blocks are the heads' k^T v
+    kv = kv * (head[:, None] == head[None, :]).to(kv.dtype)
+    head_sums = k.sum(dim=1)[:, :, None] * (head[:, None] == torch.arange(nhead, device=q.device)).to(k.dtype)
+    z = 1.0 / (torch.bmm(q, head_sums) + eps)  # (B, L, H): 1 / (q . sum_s k) per head
+    out = torch.bmm(q, kv).view(b, -1, nhead, c // nhead) * (z * s)[:, :, :, None]
+    return out.view(b, -1, c)
 
 
 class EncoderLayer(nn.Module):
@@ -40,7 +53,6 @@ class EncoderLayer(nn.Module):
     def __init__(self, d_model: int, nhead: int) -> None:
         super().__init__()
         self.nhead = nhead
-        self.dim = d_model // nhead
         self.q_proj = nn.Linear(d_model, d_model, bias=False)
         self.k_proj = nn.Linear(d_model, d_model, bias=False)
         self.v_proj = nn.Linear(d_model, d_model, bias=False)
@@ -53,16 +65,13 @@ class EncoderLayer(nn.Module):
     def forward(self, x: Tensor, source: Tensor, x_mask: Optional[Tensor] = None,
                 source_mask: Optional[Tensor] = None) -> Tensor:
         """x (B, L, C), source (B, S, C), masks (B, L) / (B, S) bool -> (B, L, C)."""
-        b = x.shape[0]
         if source is x:  # self-attention: one product for q, k and v
             weight = torch.cat([self.q_proj.weight, self.k_proj.weight, self.v_proj.weight])
-            q, k, v = F.linear(x, weight).view(b, -1, 3, self.nhead, self.dim).unbind(2)
+            q, k, v = F.linear(x, weight).chunk(3, dim=2)
         else:
-            q = self.q_proj(x).view(b, -1, self.nhead, self.dim)
-            k = self.k_proj(source).view(b, -1, self.nhead, self.dim)
-            v = self.v_proj(source).view(b, -1, self.nhead, self.dim)
-        message = linear_attention(q, k, v, x_mask, source_mask)
-        message = self.norm1(self.merge(message.reshape(b, -1, self.nhead * self.dim)))
+            q, k, v = self.q_proj(x), self.k_proj(source), self.v_proj(source)
+        message = linear_attention(q, k, v, self.nhead, x_mask, source_mask)
+        message = self.norm1(self.merge(message))
         message = self.norm2(self.mlp(torch.cat([x, message], dim=2)))
         return x + message
 
