@@ -28,6 +28,7 @@ from stfm_core.errors import InputError
 from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, TrackingStatus
 from stfm_core.matcher import MatchResult
 from stfm_core.matchers import PairMatcher
+from stfm_core.settings import MatchSettings
 
 from .conversions import image_to_matcher_input, stamp_to_ns
 from .pipeline import PipelineSettings, Problem, decode_camera, decode_depth, decode_message
@@ -102,11 +103,19 @@ class TrackingState:
 
 class _TimedMatcher:
     """Forwards ``match`` to ``inner`` and adds up the seconds it took (the front end may match a
-    frame twice: against its keyframe, then against the last lost frame)."""
+    frame twice: against its keyframe, then against the last lost frame). Forwards ``settings``
+    too, so that the front end scales its pixel thresholds to the matcher's working resolution
+    (`stfm_core.frontend.frontend.matcher_pixel_scale`) as it would for ``inner`` itself."""
 
     def __init__(self, inner: PairMatcher) -> None:
         self.inner = inner
         self.seconds = 0.0
+
+    @property
+    def settings(self) -> Optional[MatchSettings]:
+        """The inner matcher's match settings; None for one without (SIFT, the peers)."""
+        settings = getattr(self.inner, "settings", None)
+        return settings if isinstance(settings, MatchSettings) else None
 
     def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
               depth1: Optional[np.ndarray] = None) -> MatchResult:

@@ -39,6 +39,7 @@ def test_elu_feature_map_is_elu_plus_one() -> None:
     assert elu_feature_map(strided).is_contiguous()
 
 
+# head widths 6 (all heads in one product), 12 and 32 (per head)
 @pytest.mark.parametrize("shape", [(300, 25, 25, 4, 6), (1, 600, 500, 8, 12), (2, 50, 70, 8, 32)])
 @pytest.mark.parametrize("masked", [False, True])
 def test_linear_attention_equals_per_head(shape, masked) -> None:
@@ -53,14 +54,15 @@ def test_linear_attention_equals_per_head(shape, masked) -> None:
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 
-def test_linear_attention_gradients_equal_per_head() -> None:
+@pytest.mark.parametrize("nhead", [8, 2])  # head width 4 (all heads in one product) and 16 (per head)
+def test_linear_attention_gradients_equal_per_head(nhead: int) -> None:
     """Training goes through the same function: its gradients are the per-head ones too."""
     g = torch.Generator().manual_seed(1)
     leaves = [torch.randn(3, 40, 32, generator=g, requires_grad=True) for _ in range(3)]
     weights = torch.randn(3, 40, 32, generator=g)
     q, k, v = leaves
-    got = torch.autograd.grad((linear_attention(q, k, v, 4) * weights).sum(), leaves)
-    want = torch.autograd.grad((per_head_attention(q, k, v, 4) * weights).sum(), leaves)
+    got = torch.autograd.grad((linear_attention(q, k, v, nhead) * weights).sum(), leaves)
+    want = torch.autograd.grad((per_head_attention(q, k, v, nhead) * weights).sum(), leaves)
     for g_got, g_want in zip(got, want):
         torch.testing.assert_close(g_got, g_want, rtol=1e-4, atol=1e-6)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 from stfm_core.errors import InputError
 
@@ -10,6 +10,14 @@ from stfm_core.errors import InputError
 @dataclass(frozen=True)
 class FrontEndConfig:
     """Thresholds of `FrontEnd`; the defaults suit 640x480-class images and the stfm matcher.
+
+    Pixel thresholds (the ``*_px`` fields) are in the pixels where the matcher localises its
+    keypoints: the image's own for SIFT and the peers, the working resolution for a
+    `stfm_core.Matcher` that downscales a larger image (``resize_long_side``). `FrontEnd` turns them
+    into image pixels with `in_image_pixels`, so that a 1241x376 KITTI frame matched at 640x194
+    gets the tolerances the matcher's accuracy calls for (its errors in image pixels are ~1.9x
+    larger) and its coarse grid's spacing. Counts are not scaled: how many inliers make a pose
+    trustworthy does not depend on the image's size.
 
     Tracking status (per frame, against the current keyframe):
         min_matches: fewer matches than this (after removing duplicates), or fewer geometric
@@ -61,6 +69,16 @@ class FrontEndConfig:
     same_point_px: float = 0.5
     carry_radius_px: float = 4.0
     min_triangulation_deg: float = 1.0
+
+    def in_image_pixels(self, pixels_per_matcher_pixel: float) -> "FrontEndConfig":
+        """A copy with every ``*_px`` threshold multiplied by ``pixels_per_matcher_pixel`` (>= 1: image
+        pixels per pixel of the matcher's working resolution); itself when that is 1."""
+        if pixels_per_matcher_pixel == 1.0:
+            return self
+        if not pixels_per_matcher_pixel >= 1.0:
+            raise InputError(f"pixels_per_matcher_pixel must be >= 1, got {pixels_per_matcher_pixel!r}")
+        return replace(self, **{f.name: getattr(self, f.name) * pixels_per_matcher_pixel
+                                for f in fields(self) if f.name.endswith("_px")})
 
     def __post_init__(self) -> None:
         for f in fields(self):

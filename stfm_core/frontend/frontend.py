@@ -23,7 +23,8 @@ from stfm_core.frontend.uncertainty import (
 )
 from stfm_core.geometry import first_occurrences, normalize_keypoints, se3_inverse
 from stfm_core.matchers import PairMatcher
-from stfm_core.preprocess import check_depth, check_image
+from stfm_core.preprocess import check_depth, check_image, network_size
+from stfm_core.settings import MatchSettings
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,20 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
     return K
 
 
+def matcher_pixel_scale(matcher: object, image_shape: tuple[int, ...]) -> float:
+    """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in an image
+    of ``image_shape`` (H, W, ...): > 1 when a matcher with match settings (``settings``, a
+    `MatchSettings`: `stfm_core.Matcher` or a wrapper that forwards them) downscales the image to
+    its ``resize_long_side``; 1 for an image at or below that size and for matchers that work at
+    the image's own size (SIFT, ORB, the peers)."""
+    settings = getattr(matcher, "settings", None)
+    if not isinstance(settings, MatchSettings):
+        return 1.0
+    height, width = image_shape[:2]
+    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side)
+    return max(width, height) / max(working_width, working_height)
+
+
 class FrontEnd:
     """A visual-odometry front end around any pair matcher (`stfm_core.Matcher`, `SiftMatcher`).
 
@@ -111,6 +126,10 @@ class FrontEnd:
     ``FrameResult.metric_scale`` is False. A LOST frame holds the pose; tracking resumes against
     the keyframe when it matches again, or, failing that, a new segment starts from the last lost
     frame as soon as a frame matches it.
+
+    The pixel thresholds of ``config`` are in the matcher's working pixels (`FrontEndConfig`);
+    each pair is checked with them scaled to image pixels by `matcher_pixel_scale`, read from the
+    matcher's settings at that pair (a resolution changed between frames applies at once).
 
     Not thread-safe: call it from one thread (a node's worker). `reset` forgets everything.
     """
@@ -198,7 +217,7 @@ class FrontEnd:
     def _estimate(self, keyframe: _Keyframe, frame: _Frame,
                   matches: _Matches) -> tuple[np.ndarray, np.ndarray, Optional[MotionEstimate]]:
         """Anchor index (N,) of each match, keyframe depth (N,) at its keypoint, and the motion."""
-        cfg = self.config
+        cfg = self._pair_config(keyframe, frame)
         found = keyframe.anchors.lookup(matches.kpts0, cfg.same_point_px, cfg.carry_radius_px)
         depth0 = sample_depth(keyframe.depth, matches.raw0)
         carried = np.isnan(depth0) & (found >= 0)
@@ -214,6 +233,13 @@ class FrontEnd:
         motion = estimate_motion(matches.kpts0, matches.kpts1, depth0, keyframe.frame.K, frame.K,
                                  keyframe.frame.image.shape[:2], keyframe.has_depth, cfg, errors)
         return found, depth0, motion
+
+    def _pair_config(self, keyframe: _Keyframe, frame: _Frame) -> FrontEndConfig:
+        """The config with its pixel thresholds in this pair's image pixels (the coarser of its two
+        images, should their sizes differ)."""
+        scale = max(matcher_pixel_scale(self.matcher, keyframe.frame.image.shape),
+                    matcher_pixel_scale(self.matcher, frame.image.shape))
+        return self.config.in_image_pixels(scale)
 
     def _track(self, frame: _Frame) -> FrameResult:
         keyframe = self._keyframe
@@ -291,7 +317,7 @@ class FrontEnd:
             confidence=matches.confidence[inl].astype(np.float32), keyframe_pixels=raw_points0.astype(np.float32),
             depth=(backproject(points0, depth_points0, K0) @ R.T + t)[:, 2].astype(np.float32),
             velocity=self._velocity(seen.ids, raw_pixels1, frame.stamp), age=seen.age)
-        promote = self._should_promote(keyframe, motion)
+        promote = self._should_promote(keyframe, frame, motion)
         if promote:
             self._keyframe = self._promote(frame, points0, pixels1, tracks, depth_points0, errors0, motion, K0,
                                            world_covariance, cross, sensitivity)
@@ -314,8 +340,8 @@ class FrontEnd:
         velocity[match] = (pixels[match] - previous.pixels[order[at[match]]]) / dt
         return velocity
 
-    def _should_promote(self, keyframe: _Keyframe, motion: MotionEstimate) -> bool:
-        cfg = self.config
+    def _should_promote(self, keyframe: _Keyframe, frame: _Frame, motion: MotionEstimate) -> bool:
+        cfg = self._pair_config(keyframe, frame)
         if not motion.translation_observed or motion.status not in (TrackingStatus.VALID, TrackingStatus.FEW_MATCHES):
             return False
         if not keyframe.has_depth:

@@ -16,31 +16,44 @@ def elu_feature_map(x: Tensor) -> Tensor:
     return torch.exp(x.clamp(max=0)) + x.clamp(min=0)
 
 
+# Below this head width all heads go through one (C, C) product (see linear_attention).
+FUSED_HEADS_MAX_DIM = 8
+
+
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, nhead: int, q_mask: Optional[Tensor] = None,
                      kv_mask: Optional[Tensor] = None, eps: float = 1e-6) -> Tensor:
     """Multi-head linear attention with the elu+1 feature map (Katharopoulos et al.).
 
-    q (B, L, C), k and v (B, S, C) with heads of C / nhead consecutive channels, masks (B, L) / (B, S)
-    bool (True = valid) -> (B, L, C). Values are divided by S before the sums and multiplied back after:
-    the same numbers in exact arithmetic, but the sums stay small in half precision.
-    All heads go through one (C, C) product per sample with the cross-head blocks zeroed instead of
-    one (D, D) product per head: the fine level has thousands of 25-long windows with D = 6, where the
-    per-head batched products and their transposed copies cost twice as much as this (the zeroed blocks
-    add exact zeros, so only the summation order differs from the per-head products).
+    q (B, L, C), k and v (B, S, C) with heads of D = C / nhead consecutive channels, masks (B, L) /
+    (B, S) bool (True = valid) -> (B, L, C). Values are divided by S before the sums and multiplied back
+    after: the same numbers in exact arithmetic, but the sums stay small in half precision.
+    Narrow heads (D < FUSED_HEADS_MAX_DIM, the lite fine level: thousands of 25-long windows with D = 6)
+    go through one (C, C) product per sample with the cross-head blocks zeroed, because there the
+    per-head (D, D) products and their transposed copies cost more than the zeros (measured: 26 vs 42 ms
+    for 2000 windows, C = 24, 4 heads); wider heads (LoFTR's D = 16 / 32) the per-head way, where the
+    zeros would cost more (256 vs 431 ms for C = 128, 8 heads). Both give the same numbers up to the
+    order of the sums.
     """
     b, s, c = k.shape
-    head = torch.arange(c, device=q.device) // (c // nhead)  # head of each channel
+    d = c // nhead
     q, k = elu_feature_map(q), elu_feature_map(k)
     if q_mask is not None:
         q = q * q_mask[:, :, None]
     if kv_mask is not None:
         k = k * kv_mask[:, :, None]
         v = v * kv_mask[:, :, None]
+    if d >= FUSED_HEADS_MAX_DIM:
+        qh, kh = q.view(b, -1, nhead, d).transpose(1, 2), k.view(b, s, nhead, d).transpose(1, 2)
+        vh = (v / s).view(b, s, nhead, d).transpose(1, 2)  # (B, H, S, D) views
+        kv_heads = kh.transpose(2, 3) @ vh  # (B, H, D, D)
+        z_heads = 1.0 / ((qh * kh.sum(dim=2, keepdim=True)).sum(dim=3, keepdim=True) + eps)  # (B, H, L, 1)
+        return ((qh @ kv_heads) * (z_heads * s)).transpose(1, 2).reshape(b, -1, c)
+    head = torch.arange(c, device=q.device) // d  # head of each channel
     kv = torch.bmm(k.transpose(1, 2), v / s)  # (B, C, C); the (D, D) diagonal blocks are the heads' k^T v
     kv = kv * (head[:, None] == head[None, :]).to(kv.dtype)
     head_sums = k.sum(dim=1)[:, :, None] * (head[:, None] == torch.arange(nhead, device=q.device)).to(k.dtype)
     z = 1.0 / (torch.bmm(q, head_sums) + eps)  # (B, L, H): 1 / (q . sum_s k) per head
-    out = torch.bmm(q, kv).view(b, -1, nhead, c // nhead) * (z * s)[:, :, :, None]
+    out = torch.bmm(q, kv).view(b, -1, nhead, d) * (z * s)[:, :, :, None]
     return out.view(b, -1, c)
 
 
