@@ -32,6 +32,7 @@ from stfm_core.frontend import (
     TrackingStatus,
     covariance_in_parent_axes,
 )
+from stfm_core.frontend.frontend import matcher_pixel_scale
 from stfm_core.frontend.motion import backproject, estimate_motion, project, triangulate
 from stfm_core.frontend.uncertainty import (
     DepthErrors,
@@ -41,8 +42,9 @@ from stfm_core.frontend.uncertainty import (
     triangulated_depths,
 )
 from stfm_core.geometry import rotation_angle_deg, se3_inverse
+from stfm_core.settings import MatchSettings
 from stfm_ros.conversions import numpy_to_image
-from stfm_ros.frontend_pipeline import FrameMessages, FrontEndPipeline
+from stfm_ros.frontend_pipeline import FrameMessages, FrontEndPipeline, _TimedMatcher
 from stfm_ros.problems import InputProblem, ProblemKind
 
 EXACT = SyntheticConfig(photometric=False, sensor_noise=False, depth_noise=False)
@@ -372,6 +374,64 @@ def test_runs_on_the_stfm_matcher(lite_checkpoint: Path, small_sequence: list[St
 def test_matcher_must_have_match() -> None:
     with pytest.raises(TypeError):
         FrontEnd(object())  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------
+# Pixel thresholds in the matcher's working pixels
+
+
+def test_pixel_scale_follows_the_matchers_working_resolution(lite_checkpoint: Path) -> None:
+    """A 1241x376 KITTI frame is matched at 640x194: 1.94 image pixels per matcher pixel; an image
+    at or below 640 px, SIFT (full resolution) and resize_long_side None: 1. The replay's timing
+    wrapper passes the settings on, so the node and stfm-replay scale as eval_vo does."""
+    matcher = Matcher.from_pretrained(lite_checkpoint)
+    assert matcher.resize_long_side == 640
+    kitti, vga, small = (376, 1241, 3), (480, 640, 3), (120, 160)
+    assert matcher_pixel_scale(matcher, kitti) == pytest.approx(1241 / 640)
+    assert matcher_pixel_scale(_TimedMatcher(matcher), kitti) == matcher_pixel_scale(matcher, kitti)
+    assert matcher_pixel_scale(matcher, vga) == matcher_pixel_scale(matcher, small) == 1.0
+    assert matcher_pixel_scale(SiftMatcher(), kitti) == matcher_pixel_scale(_TimedMatcher(SiftMatcher()), kitti) == 1.0
+    matcher.resize_long_side = None
+    assert matcher_pixel_scale(matcher, kitti) == 1.0
+
+    config = FrontEndConfig()
+    assert config.in_image_pixels(1.0) is config
+    wide = config.in_image_pixels(2.0)
+    assert (wide.ransac_px, wide.pnp_ransac_px, wide.carry_radius_px, wide.same_point_px) == (2.0, 4.0, 8.0, 1.0)
+    assert (wide.min_parallax_px, wide.keyframe_max_parallax_px) == (16.0, 80.0)
+    assert (wide.min_inliers, wide.keyframe_min_inliers, wide.min_matches) == (40, 80, 15)  # counts stay
+    with pytest.raises(InputError):
+        config.in_image_pixels(0.5)
+
+
+class DownscalingMatcher:
+    """The oracle's matches with the error of a matcher that localises at ``resize_long_side``:
+    image-1 keypoints off by 1.5 px per axis (Gaussian, seeded), which is 0.75 matcher pixels when
+    it works at half the image's size. Settings as `stfm_core.Matcher` has them."""
+
+    def __init__(self, inner: OracleMatcher, resize_long_side: Optional[int]) -> None:
+        self.inner = inner
+        self.settings = MatchSettings(resize_long_side=resize_long_side)
+        self.rng = np.random.default_rng(0)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
+        r = self.inner.match(image0, image1)
+        return OracleMatcher._result(r.keypoints0, r.keypoints1 + self.rng.normal(0.0, 1.5, r.keypoints1.shape))
+
+
+def test_thresholds_scale_for_an_image_larger_than_the_working_resolution(small_sequence: list[StereoFrame]) -> None:
+    """The same matches (1.5 px noise): a matcher working at half the 160x120 size (80 px) has them
+    checked at 2x the pixel thresholds and keeps nearly all; at the image's own size the same
+    thresholds reject many. Counts, poses and statuses otherwise come from the same geometry."""
+    def inlier_fraction(resize_long_side: Optional[int]) -> float:
+        frontend = FrontEnd(DownscalingMatcher(OracleMatcher(small_sequence), resize_long_side), SMALL)
+        results = run(frontend, small_sequence[:6])[1:]
+        assert all(r.status is TrackingStatus.VALID for r in results)
+        return sum(r.num_inliers for r in results) / sum(r.num_matches for r in results)
+
+    downscaled, own_size = inlier_fraction(80), inlier_fraction(160)
+    assert downscaled > 0.9 and own_size < 0.75, (downscaled, own_size)
 
 
 # ---------------------------------------------------------------------------------------------
