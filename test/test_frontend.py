@@ -650,3 +650,23 @@ def test_narrow_baseline_gives_a_larger_covariance_than_a_wide_one() -> None:
         draw = _draw(points_w, [_pose([0.0, -0.01, 0.0], [baseline, 0.0, 0.0]), BEYOND], 0.3, np.random.default_rng(2))
         sigma[baseline] = np.sqrt(np.diag(draw["relative covariance"]))
     assert np.all(sigma[0.03] > 2.0 * sigma[0.15]), (sigma[0.03] / sigma[0.15]).round(2)
+
+
+def test_pnp_inlier_without_its_own_depth_gives_a_finite_covariance() -> None:
+    """Two matches rounding to one keyframe pixel, one of them without depth: PnP samples the other's
+    depth for both and may keep both as inliers; the covariance must come from the one with depth
+    only (a NaN here once crashed the keyframe switch of a KITTI clip)."""
+    rng = np.random.default_rng(3)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    kpts0 = np.stack([rng.uniform(40, 600, 80), rng.uniform(40, 440, 80)], axis=1).round()
+    depth0 = rng.uniform(3.0, 8.0, 80)
+    kpts0 = np.concatenate([kpts0, kpts0[:10] + 0.2])  # same rounded pixels as the first ten
+    depth0 = np.concatenate([depth0, np.full(10, np.nan)])
+    T = _pose([0.0, 0.02, 0.0], [0.3, 0.0, 0.05])
+    points1 = backproject(kpts0, np.concatenate([depth0[:80], depth0[:10]]), K) @ T[:3, :3].T + T[:3, 3]
+    kpts1 = project(points1, K)
+    errors = DepthErrors(np.full(90, 0.01), np.zeros((90, 6)))
+    motion = estimate_motion(kpts0, kpts1, depth0, K, K, (480, 640), True, FrontEndConfig(), depth_errors=errors)
+    assert motion is not None and motion.translation_observed
+    assert np.all(np.isfinite(motion.covariance)) and np.all(np.isfinite(motion.sensitivity))
+    np.testing.assert_allclose(motion.T_0to1, T, atol=1e-3)

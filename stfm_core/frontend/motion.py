@@ -215,8 +215,10 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
         pose = estimate_pose_pnp(kpts0, kpts1, _sparse_depth(kpts0, depth0, image0_shape), K0, K1,
                                  thresh_px=config.pnp_ransac_px, confidence=config.ransac_confidence)
         if pose is not None and pose.num_inliers >= config.min_matches:
-            has_depth = pose.inliers  # PnP inliers all have depth
             no_depth = ~(np.isfinite(depth0) & (depth0 > 0))
+            # A PnP inlier may have no depth of its own: it was sampled from another match that
+            # rounds to the same pixel (`_sparse_depth`); it is verified like the others without.
+            has_depth = pose.inliers & ~no_depth
             f = np.mean([K1[0, 0], K1[1, 1]])
             epipolar = symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
             inliers = has_depth | (no_depth & (epipolar <= 2.0 * (config.ransac_px / f) ** 2))
