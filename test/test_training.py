@@ -93,6 +93,18 @@ def test_fine_tune_starts_from_init_weights_on_mix_v2(tmp_path: Path) -> None:
     assert any(not torch.equal(tuned.net.state_dict()[k], v) for k, v in params(source.net.state_dict()).items())
 
 
+def test_freeze_batchnorm_keeps_the_statistics_and_trains_the_rest(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)
+    trainer = Trainer(TrainConfig(out_dir=str(tmp_path / "frozen"), max_steps=2, freeze_batchnorm=True, **unimodal))
+    before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    trainer.run()
+    after = trainer.net.state_dict()
+    statistics = [k for k in before if "running_" in k or "num_batches" in k]
+    assert statistics and all(torch.equal(before[k], after[k]) for k in statistics)
+    assert any(not torch.equal(before[k], after[k]) for k in params(before))
+
+
 def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:
     from stfm_core.matcher import Matcher
     from stfm_core.training.promote import promote

@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher", help="teacher checkpoint for distillation (student)")
     p.add_argument("--init", help="fine-tune: start from this checkpoint (same architecture as --model)")
     p.add_argument("--unimodal", action="store_true", help="student without teacher (ground truth only)")
+    p.add_argument("--freeze-bn", action="store_true",
+                   help="fine-tune: BatchNorm layers in eval mode (their statistics stay the --init weights')")
     p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
     p.add_argument("--model", default="lite", choices=["lite", "slim", "full"])
     p.add_argument("--steps", type=int, default=100_000, help="total optimiser steps (also the schedule length)")
@@ -57,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(role=args.role, model=args.model, out_dir=args.out, teacher_checkpoint=args.teacher,
-                       init_checkpoint=args.init,
+                       init_checkpoint=args.init, freeze_batchnorm=args.freeze_bn,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
                        batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
                        height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,

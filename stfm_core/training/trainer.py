@@ -50,6 +50,9 @@ class TrainConfig:
     out_dir: str = "runs/teacher"
     teacher_checkpoint: Optional[str] = None
     init_checkpoint: Optional[str] = None  # fine-tune: start from these weights (same architecture)
+    # Fine-tune with every BatchNorm in eval mode: its statistics stay those of the init weights (batches
+    # of 4 at a few sizes move them away from what inference then uses).
+    freeze_batchnorm: bool = False
     use_mqd: bool = True
     use_attentive: bool = True
     batch_size: int = 4  # per process and per accumulation step
@@ -255,6 +258,10 @@ class Trainer:
 
     def train_step(self, micro_batches: list[PairBatch]) -> dict[str, float]:
         self.step_module.train()
+        if self.cfg.freeze_batchnorm:
+            for module in self.net.modules():
+                if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                    module.eval()
         self.optimizer.zero_grad(set_to_none=True)
         logged: dict[str, float] = {}
         for k, batch in enumerate(micro_batches):
