@@ -17,7 +17,7 @@ PnP: on the set's depth, metric):
     translation metric (PnP)       3 axes, metres
 
 Sets: ``synthetic`` = the held-out validation seeds of the training renderer at 640x480, the
-resolution users run (`stfm_core.training.validate.validation_pairs`; rooms as in data mix v1 and
+resolution users run (`stfm_core.training.validation.validation_pairs`; rooms as in data mix v1 and
 KITTI-like streets, half each; textures from ``--texture-dir``, the training photos);
 ``synthetic320`` = the 320x240 procedural rooms of ``stfm eval --dataset synthetic`` (a reference:
 the matcher's shared error in pixels is larger on those small images); ``tum``, ``kitti``.
@@ -51,7 +51,7 @@ from stfm_core.evaluation.readers import open_dataset  # noqa: E402
 from stfm_core.evaluation.types import EvalPair, PoseGT  # noqa: E402
 from stfm_core.geometry import se3_inverse  # noqa: E402
 from stfm_core.matchers import PairMatcher, load_matcher  # noqa: E402
-from stfm_core.training.validate import validation_pairs  # noqa: E402
+from stfm_core.training.validation import validation_pairs  # noqa: E402
 
 READER_SETS = {"synthetic320": ("synthetic", None), "tum": ("tum-rgbd", "tum-rgbd"),
                "kitti": ("kitti", "kitti-odometry")}

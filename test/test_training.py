@@ -105,6 +105,25 @@ def test_freeze_batchnorm_keeps_the_statistics_and_trains_the_rest(tmp_path: Pat
     assert any(not torch.equal(before[k], after[k]) for k in params(before))
 
 
+def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Path) -> None:
+    """`python -m stfm_core.training.validate`: a table row per checkpoint and family; a missing or
+    corrupt checkpoint is a message and exit code 2, without a traceback (or a runpy warning)."""
+    torch.set_num_threads(1)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "run"), max_steps=1, role="student", use_mqd=False,
+                        use_attentive=False, **SMALL)).run()
+    (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint")
+    command = [sys.executable, "-m", "stfm_core.training.validate", "--size", "160", "120", "--pairs", "1",
+               "--family", "rooms_v1"]
+    ok = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}"], capture_output=True,
+                        text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    assert "| tiny | rooms_v1 | 1 |" in ok.stdout and "Warning" not in ok.stderr
+    for bad in (tmp_path / "missing.pt", tmp_path / "corrupt.pt"):
+        refused = subprocess.run([*command, "--checkpoint", f"x={bad}"], capture_output=True, text=True, timeout=300)
+        assert refused.returncode == 2 and refused.stderr.startswith("error:") and "Traceback" not in refused.stderr
+        assert refused.stdout == ""
+
+
 def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:
     from stfm_core.matcher import Matcher
     from stfm_core.training.promote import promote

@@ -32,7 +32,7 @@ from ..errors import CheckpointError
 from ..losses import LossWeights
 from ..model import STFMNet
 from .step import TrainingStep
-from .validate import validate
+from .validation import validate
 
 TRAIN_SEED_SPACE = 10**6  # synthetic TRAIN_SEEDS; validation seeds lie above it
 

@@ -1,0 +1,59 @@
+"""Validation on held-out synthetic seeds: pose AUC@5/10/20 and epipolar precision (the command line that
+compares checkpoints is `validate.py`)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..data.sample import RGBDPair
+from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
+from ..model import STFMNet
+from ..preprocess import normalise_images
+
+VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
+
+
+@lru_cache(maxsize=8)
+def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[str],
+                     family: str = "rooms_v1") -> tuple[RGBDPair, ...]:
+    """The first `count` held-out seeds of one family. rooms_v1 (the default, and what the training log
+    reports) is the validation of every run so far: rooms without rotation or appearance changes; the
+    other families are those of data mix v2 (``data/mixture.py``) with its appearance changes."""
+    from ..data.mixture import TrainingMixture
+    from ..data.synthetic import VALIDATION_SEEDS
+    mixture = TrainingMixture((width, height), texture_dir, "v2")
+    return tuple(mixture.render_family(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
+
+
+@torch.no_grad()
+def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
+             device: torch.device, family: str = "rooms_v1") -> dict[str, float]:
+    """Match `count` held-out pairs with the network's default settings; AUC in percent."""
+    was_training = net.training
+    net.eval()
+    errors, precisions, counts = [], [], []
+    for pair in validation_pairs(count, width, height, texture_dir, family):
+        def tensor(img: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255).to(device)
+        d0 = torch.from_numpy(pair.depth0)[None].to(device)
+        d1 = torch.from_numpy(pair.depth1)[None].to(device)
+        x0 = normalise_images(tensor(pair.image0), net.config.in_channels, d0)
+        x1 = normalise_images(tensor(pair.image1), net.config.in_channels, d1)
+        m = net(x0, x1)
+        k0, k1 = m.keypoints0.cpu().numpy().astype(np.float64), m.keypoints1.cpu().numpy().astype(np.float64)
+        counts.append(len(k0))
+        dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
+        precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
+        pose = estimate_relative_pose(k0, k1, pair.K0, pair.K1)
+        if pose is None:
+            errors.append(np.inf)
+        else:
+            errors.append(max(relative_pose_error(pose.R, pose.t, pair.T_0to1[:3, :3], pair.T_0to1[:3, 3])))
+    net.train(was_training)
+    auc = pose_auc(errors, (5, 10, 20))
+    return {"val_auc5": 100 * auc[5], "val_auc10": 100 * auc[10], "val_auc20": 100 * auc[20],
+            "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts))}
