@@ -21,27 +21,25 @@ A backend that is not installed is left out of the rows.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_model import load_pair  # noqa: E402  (a script beside this one, not a package)
+from bench_model import interleaved, load_pair  # noqa: E402  (a script beside this one, not a package)
 
 from stfm_core import Matcher, MatchResult  # noqa: E402
 from stfm_core.model.backbone import Pyramid, ResNetFPN  # noqa: E402
 from stfm_core.preprocess import normalise_images, prepare  # noqa: E402
 
 Run = Callable[..., list[np.ndarray]]  # inputs (contiguous float32 arrays) -> outputs as numpy
-Result = TypeVar("Result")
 
 
 class BottomUp(nn.Module):
@@ -118,18 +116,6 @@ def installed(name: str) -> bool:
     except ImportError:
         return False
     return True
-
-
-def interleaved(fns: dict[str, Callable[[], Result]], repeats: int) -> tuple[dict[str, float], dict[str, Result]]:
-    """Each once as a warm-up, then `repeats` rounds in turn -> (median ms, outputs) per name."""
-    out = {name: fn() for name, fn in fns.items()}
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t = time.perf_counter()
-            out[name] = fn()
-            times[name].append(1000 * (time.perf_counter() - t))
-    return {name: statistics.median(v) for name, v in times.items()}, out
 
 
 def bound(run: Run, inputs: list[np.ndarray]) -> Callable[[], list[np.ndarray]]:

@@ -32,6 +32,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import cv2
 import numpy as np
@@ -44,6 +45,7 @@ from stfm_core.settings import resolve_threads
 ROOT = Path(__file__).resolve().parents[1]
 PAIR = [ROOT.parent / "shared" / "data" / "middlebury-templering" / f"templeR{n:04d}.png" for n in (13, 14)]
 GiB = 1024**3
+Result = TypeVar("Result")
 
 
 def load_pair(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -69,11 +71,11 @@ def dense_coarse(matcher: Matcher):
         del net.forward
 
 
-def interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
+def interleaved(fns: dict[str, Callable[[], Result]], repeats: int) -> tuple[dict[str, float], dict[str, Result]]:
     """Each function once as a warm-up, then `repeats` rounds calling each in turn, so that the machine's
     drift hits all alike. -> (median ms per name, last result per name)."""
     out = {name: fn() for name, fn in fns.items()}
-    times: dict = {name: [] for name in fns}
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             t = time.perf_counter()

@@ -73,6 +73,9 @@ __all__ = [
     "so3_log",
     "pixel_variance",
     "parameter_covariance",
+    "numeric_jacobian",
+    "projection_jacobian",
+    "reprojection_jacobian",
 ]
 
 # Variance (squared units) of pose components the measurements do not determine at all: large
@@ -174,8 +177,8 @@ def _inverse_information(information: np.ndarray) -> np.ndarray:
     return np.clip(covariance, -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
 
 
-def _numeric_jacobian(f: Callable[[np.ndarray], np.ndarray], dim: int, step: float = 1e-6) -> np.ndarray:
-    """(M, dim) central-difference Jacobian of f: (dim,) -> (M,) at 0."""
+def numeric_jacobian(f: Callable[[np.ndarray], np.ndarray], dim: int, step: float = 1e-6) -> np.ndarray:
+    """(M, dim) central-difference Jacobian of f: (dim,) -> (M,) at 0 (step in f's input units)."""
     columns = []
     for i in range(dim):
         d = np.zeros(dim)
@@ -258,7 +261,7 @@ def refine_essential(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t: np.
         def perturbed(theta: np.ndarray, R: np.ndarray = R, t: np.ndarray = t, B: np.ndarray = B) -> np.ndarray:
             return sampson_residuals(kpts0, kpts1, *_essential_perturbed(R, t, B, theta), K0, K1)
 
-        J = _numeric_jacobian(perturbed, 5)
+        J = numeric_jacobian(perturbed, 5)
         H, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(8):
@@ -288,7 +291,7 @@ def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t:
     def perturbed(theta: np.ndarray) -> np.ndarray:
         return sampson_residuals(kpts0, kpts1, *_essential_perturbed(R, t, B, theta), K0, K1)
 
-    J = _numeric_jacobian(perturbed, 5)
+    J = numeric_jacobian(perturbed, 5)
     theta_covariance = parameter_covariance(J, kpts0, variance, SYSTEMATIC_SAMPSON_STD)
     T_1in0 = se3_inverse(make_se3(R, t))
 
@@ -300,7 +303,7 @@ def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t:
         rotation = so3_log(T[:3, :3] @ T_1in0[:3, :3].T)
         return np.concatenate([T[:3, 3] - T_1in0[:3, 3], rotation])
 
-    Fj = _numeric_jacobian(published, 5)
+    Fj = numeric_jacobian(published, 5)
     covariance = Fj @ theta_covariance @ Fj.T
     covariance = mark_magnitude_unknown(0.5 * (covariance + covariance.T), T_1in0[:3, 3])
     return covariance, float(np.sqrt(variance))
@@ -324,7 +327,7 @@ def essential_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.
 
 # ------------------------------------------------------------------------------ PnP / reprojection
 
-def _projection_jacobian(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+def projection_jacobian(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(M, 2, 3) derivative of the pixel projection at camera points (M, 3)."""
     x, y, z = points.T
     fx, fy = K[0, 0], K[1, 1]
@@ -334,6 +337,24 @@ def _projection_jacobian(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     J[:, 1, 1] = fy / z
     J[:, 1, 2] = -fy * y / z**2
     return J
+
+
+def _skew_rows(points: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) [p]x of each of the points (M, 3)."""
+    x, y, z = np.asarray(points, np.float64).T
+    S = np.zeros((len(x), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -z, y, -x
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = z, -y, x
+    return S
+
+
+def reprojection_jacobian(points1: np.ndarray, K1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d pixel / d point (M, 2, 3), d pixel / d xi (M, 2, 6)) at camera-1 points (M, 3) for the right
+    perturbation ``T_1in0 = T_hat @ exp(xi)``, xi = (translation, rotation) in camera 1's axes: the
+    points move as ``X1 = exp(-xi) X1_hat``, ``dX1/d(trans) = -I``, ``dX1/d(rot) = [X1]x``."""
+    Jp = projection_jacobian(points1, K1)
+    dX = np.concatenate([np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), _skew_rows(points1)], axis=2)
+    return Jp, Jp @ dX
 
 
 def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -346,15 +367,13 @@ def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.nda
     """((6, 6) right-perturbation covariance of T_1in0, residual std px) from reprojections.
 
     points1: (M, 3) the matched points in camera-1 coordinates, as the estimated pose puts them;
-    pixels1: (M, 2) their observed pixels. With ``T_1in0 = T_hat @ exp(xi)``, xi = (translation,
-    rotation) in camera 1's axes, the points move as ``X1 = exp(-xi) X1_hat``:
-    ``dX1/d(trans) = -I``, ``dX1/d(rot) = [X1]x``. The points are taken as exact; depth noise
+    pixels1: (M, 2) their observed pixels; perturbation as in `reprojection_jacobian`. The points are
+    taken as exact; depth noise
     and the matcher's shared error enter through SYSTEMATIC_PIXEL_STD.
     """
     if len(points1) < 3:
         return np.diag(np.full(6, UNOBSERVED_VARIANCE)), float("nan")
-    J = _projection_jacobian(points1, K1) @ np.concatenate(
-        [np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), np.stack([skew(p) for p in points1])], axis=2)
+    J = reprojection_jacobian(points1, K1)[1]
     variance = pixel_variance(_project(points1, K1) - pixels1)
     return parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD), float(np.sqrt(variance))
 
@@ -365,7 +384,7 @@ def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) 
     covariance = np.diag(np.full(6, UNOBSERVED_VARIANCE))
     if len(rays1) < 2:
         return covariance
-    J = _projection_jacobian(rays1, K1) @ np.stack([skew(p) for p in rays1])
+    J = projection_jacobian(rays1, K1) @ _skew_rows(rays1)
     variance = pixel_variance(_project(rays1, K1) - pixels1)
     covariance[3:, 3:] = parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD)
     return covariance

@@ -25,14 +25,13 @@ instead of adding up.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
 
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE
 from stfm_core.geometry import make_se3, normalize_keypoints, skew
-from stfm_core.pose import so3_exp
+from stfm_core.pose import numeric_jacobian, reprojection_jacobian, so3_exp
 
 __all__ = ["DepthErrors", "MAX_SHARED_SOURCES", "adjoint", "right_perturbed", "triangulated_depths",
            "transferred_depths", "pnp_depth_terms", "chain_covariance", "keyframe_depth_errors"]
@@ -82,16 +81,6 @@ def _triangulated_z1(n0: np.ndarray, n1: np.ndarray, T_0to1: np.ndarray) -> np.n
     return X0 @ T_0to1[2, :3] + T_0to1[2, 3]
 
 
-def _central_difference(f: Callable[[np.ndarray], np.ndarray], dim: int, step: float) -> np.ndarray:
-    """(M, dim) derivative of f: (dim,) -> (M,) at 0."""
-    columns = []
-    for i in range(dim):
-        d = np.zeros(dim)
-        d[i] = step
-        columns.append((f(d) - f(-d)) / (2 * step))
-    return np.stack(columns, axis=1)
-
-
 def triangulated_depths(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                         pixel_variance: float) -> tuple[np.ndarray, np.ndarray]:
     """Depth uncertainty in camera 1 of points triangulated from pixel matches (M, 2), (M, 2).
@@ -112,7 +101,7 @@ def triangulated_depths(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray
         derivatives.append(_triangulated_z1(n0 + shift0, n1, T_0to1) - _triangulated_z1(n0 - shift0, n1, T_0to1))
         derivatives.append(_triangulated_z1(n0, n1 + shift1, T_0to1) - _triangulated_z1(n0, n1 - shift1, T_0to1))
     var_z = pixel_variance * np.sum(np.square(derivatives), axis=0) / (2 * PIXEL_STEP) ** 2
-    G = _central_difference(lambda delta: _triangulated_z1(n0, n1, right_perturbed(T_0to1, delta)), 6, POSE_STEP)
+    G = numeric_jacobian(lambda delta: _triangulated_z1(n0, n1, right_perturbed(T_0to1, delta)), 6, POSE_STEP)
     return var_z, G
 
 
@@ -142,15 +131,7 @@ def pnp_depth_terms(points1: np.ndarray, rays1: np.ndarray, errors: DepthErrors,
     r = errors.factor.shape[1]
     if len(points1) < 3:
         return np.zeros((6, 6)), np.zeros((6, r))
-    x, y, z = points1.T
-    fx, fy = K1[0, 0], K1[1, 1]
-    Jp = np.zeros((len(points1), 2, 3))  # d pixel / d point
-    Jp[:, 0, 0], Jp[:, 0, 2] = fx / z, -fx * x / z**2
-    Jp[:, 1, 1], Jp[:, 1, 2] = fy / z, -fy * y / z**2
-    # T_keyframe_camera = T_hat exp(xi) moves the points as exp(-xi) X1: -I, [X1]x.
-    dX = np.concatenate([np.broadcast_to(-np.eye(3), (len(points1), 3, 3)), np.stack([skew(p) for p in points1])],
-                        axis=2)
-    J = Jp @ dX  # (M, 2, 6)
+    Jp, J = reprojection_jacobian(points1, K1)  # (M, 2, 3), (M, 2, 6): T_keyframe_camera = T_hat exp(xi)
     Jz = np.einsum("mij,mj->mi", Jp, rays1)  # (M, 2)
     try:
         H_inv = np.linalg.inv(np.einsum("mki,mkj->ij", J, J))
