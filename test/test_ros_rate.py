@@ -118,14 +118,16 @@ def test_node_at_640x480_publishes_at_the_models_rate_and_reports_it(spawn, rclp
     # Periods wholly inside the burst: inputs arrive at about the rate sent, pairs are processed at
     # the model's rate (the worker busy all the time: pairs x time per pair = the time covered; a pair
     # in flight at either end of the span makes this inexact, hence the margin), never faster than
-    # they arrive.
+    # they arrive. On a loaded machine DDS can hand a period's messages over in the next one (one
+    # period reads 0 Hz, the next 2x), so the input rate is judged over the span, and a
+    # period may also finish the pair in flight and the one waiting in the slot at its start.
     inside = [values for t, values in peer.statuses if start + PERIOD_S + 1.0 < t <= burst_end]
     assert inside, "no diagnostics period inside the burst"
-    for values in inside:
-        input_hz, processed_hz = float(values["input_rate_hz.image0"]), float(values["processed_rate_hz"])
-        assert 0.3 * sent_hz <= input_hz <= 1.5 * sent_hz, (input_hz, sent_hz)
-        assert processed_hz <= input_hz
     span_s = sum(float(v["period_s"]) for v in inside)
+    inputs = [float(v["input_rate_hz.image0"]) * float(v["period_s"]) for v in inside]
+    assert 0.3 * sent_hz <= sum(inputs) / span_s <= 1.5 * sent_hz, (inputs, span_s, sent_hz)
+    for n_in, values in zip(inputs, inside):
+        assert float(values["processed_rate_hz"]) * float(values["period_s"]) <= n_in + 2.05, (n_in, values)
     pairs = [float(v["processed_rate_hz"]) * float(v["period_s"]) for v in inside]
     busy_s = sum(n * sum(float(v[f"{s}_ms_mean"]) for s in ("decode", "model", "pose", "publish")) / 1000
                  for n, v in zip(pairs, inside) if n > 0)
