@@ -146,6 +146,48 @@ def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:
         assert torch.equal(v, c[k]), k
 
 
+def test_average_of_a_start_and_its_fine_tunes_is_their_weighted_mean_and_promotes(tmp_path: Path) -> None:
+    """`python -m stfm_core.training.average`: the weighted mean of every float tensor, the start's
+    integer ones, the fine-tunes' steps in meta (so promote's cumulative table stays true); sources
+    that do not share the start, or weights that do not sum to 1, are a message and exit code 2."""
+    from stfm_core.training.average import main as average_main
+    from stfm_core.training.promote import promote
+    torch.set_num_threads(1)
+    unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "start"), max_steps=1, **unimodal)).run()
+    start = tmp_path / "start" / "model.pt"
+    for name, steps in (("a", 1), ("b", 2)):
+        Trainer(TrainConfig(out_dir=str(tmp_path / name), max_steps=steps, init_checkpoint=str(start),
+                            **unimodal)).run()
+    out = tmp_path / "avg" / "model.pt"
+    assert average_main(["--out", str(out), f"{start}=0.5", f"{tmp_path / 'a' / 'model.pt'}=0.25",
+                         f"{tmp_path / 'b' / 'model.pt'}=0.25"]) == 0
+    s, a, b = (read_file(p)["model"] for p in (start, tmp_path / "a" / "model.pt", tmp_path / "b" / "model.pt"))
+    averaged = read_file(out)
+    changed = 0
+    for k, v in averaged["model"].items():
+        expected = 0.5 * s[k].double() + 0.25 * a[k].double() + 0.25 * b[k].double()
+        if v.is_floating_point():
+            torch.testing.assert_close(v.double(), expected, rtol=1e-6, atol=1e-7, msg=k)
+            changed += int(not torch.equal(v, s[k]))
+        else:
+            assert torch.equal(v, s[k]), k
+    assert changed > 0
+    meta = averaged["meta"]
+    assert meta["variant"] == "weight average" and meta["steps"] == 3 and meta["pairs_seen"] == 3
+    assert [entry["weight"] for entry in meta["averaged"]] == [0.5, 0.25, 0.25]
+    assert promote(out, start)["cumulative"]["steps"] == 1 + 3  # the start's own step, then the two fine-tunes
+
+    refused = subprocess.run([sys.executable, "-m", "stfm_core.training.average", "--out", str(tmp_path / "x.pt"),
+                              f"{tmp_path / 'a' / 'model.pt'}=0.5", f"{tmp_path / 'b' / 'model.pt'}=0.5"],
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "not a fine-tune of" in refused.stderr and "Traceback" not in refused.stderr
+    bad_sum = subprocess.run([sys.executable, "-m", "stfm_core.training.average", "--out", str(tmp_path / "x.pt"),
+                              f"{start}=0.5", f"{tmp_path / 'a' / 'model.pt'}=0.6"],
+                             capture_output=True, text=True, timeout=120)
+    assert bad_sum.returncode == 2 and "sum to 1" in bad_sum.stderr and not (tmp_path / "x.pt").exists()
+
+
 def test_mix_v2_draws_the_new_families() -> None:
     mixed = SeedDataset([(96, 72), (128, 96)], None, mix="v2", batch_size=2)
     pairs = [mixed[i] for i in range(12)]
