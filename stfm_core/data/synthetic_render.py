@@ -343,7 +343,8 @@ def capture_depth(depth: np.ndarray, cos_incidence: np.ndarray, max_range: float
     sigma *= sigma
     sigma *= np.float32(0.0019)
     sigma += np.float32(0.0012)
-    noisy = depth + sigma * _unit_noise(rng, depth.shape)
+    with np.errstate(invalid="ignore"):  # rays that hit nothing: depth inf, inf - inf; set to 0 below
+        noisy = depth + sigma * _unit_noise(rng, depth.shape)
     noisy = np.round(noisy * np.float32(1000.0)) * np.float32(1e-3)
     invalid = (depth > max_range) | (depth < min_range) | (cos_incidence < 0.12)
     # Far side of a depth jump, where the projector's pattern is hidden by the near side.
