@@ -51,7 +51,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for name, net in networks:
         for family in families:
-            r = validate(net, args.pairs, args.size[0], args.size[1], args.texture_dir, torch.device("cpu"), family)
+            r = validate(net, args.pairs, args.size[0], args.size[1], args.texture_dir, torch.device("cpu"), family,
+                         progress=f"{name} {family}")
             print(f"| {name} | {family} | {args.pairs} | {r['val_auc5']:.1f} | {r['val_auc10']:.1f} | "
                   f"{r['val_auc20']:.1f} | {r['val_precision']:.1f} | {r['val_matches']:.0f} |", flush=True)
     return 0

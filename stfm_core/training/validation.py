@@ -3,11 +3,13 @@ compares checkpoints is `validate.py`)."""
 
 from __future__ import annotations
 
+import sys
 from functools import lru_cache
 from typing import Optional
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ..data.sample import RGBDPair
 from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
@@ -31,12 +33,14 @@ def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[
 
 @torch.no_grad()
 def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
-             device: torch.device, family: str = "rooms_v1") -> dict[str, float]:
-    """Match `count` held-out pairs with the network's default settings; AUC in percent."""
+             device: torch.device, family: str = "rooms_v1", progress: Optional[str] = None) -> dict[str, float]:
+    """Match `count` held-out pairs with the network's default settings; AUC in percent. With
+    `progress`, a progress bar of that name on stderr."""
     was_training = net.training
     net.eval()
     errors, precisions, counts = [], [], []
-    for pair in validation_pairs(count, width, height, texture_dir, family):
+    pairs = validation_pairs(count, width, height, texture_dir, family)
+    for pair in tqdm(pairs, desc=progress, unit="pair", file=sys.stderr, leave=False, disable=progress is None):
         def tensor(img: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255).to(device)
         d0 = torch.from_numpy(pair.depth0)[None].to(device)
