@@ -23,6 +23,9 @@ from .messages import diagnostics_name
 from .node_base import NODE_NAME
 
 T = TypeVar("T")
+# s; longer than any parameter callback of the node takes (a weights reload: ~1 s), so a resend never
+# overtakes a slow answer in practice
+SERVICE_RESEND_S = 10.0
 
 
 class PeerTimeout(AssertionError):
@@ -115,16 +118,30 @@ class NodePeer:
         """A publisher of ``cls`` on ``topic`` (relative names are in the namespace)."""
         return self.node.create_publisher(cls, topic, self._qos)
 
+    def call(self, send: Callable[[], Any], what: str, timeout: float) -> Any:
+        """The response of a service request ``send()`` (returning a future), sent again every
+        SERVICE_RESEND_S: a request answered before the client's reply reader is matched (DDS
+        discovery, even after wait_for_service) is lost, as CI saw once. Parameter requests are
+        idempotent, so a resend is safe."""
+        deadline = time.monotonic() + timeout
+        while True:
+            future = send()
+            try:
+                self.wait(future.done, what, max(0.0, min(SERVICE_RESEND_S, deadline - time.monotonic())))
+                return future.result()
+            except PeerTimeout:
+                if time.monotonic() >= deadline:
+                    raise PeerTimeout(f"timed out after {timeout:.0f} s waiting for {what}") from None
+
     def set(self, timeout: float, **values: Any) -> list[Any]:
         """Set the node's parameters; its SetParametersResult per value."""
-        future = self.params.set_parameters([Parameter(name, value=v) for name, v in values.items()])
-        self.wait(future.done, f"set_parameters {values}", timeout)
-        return list(future.result().results)
+        parameters = [Parameter(name, value=v) for name, v in values.items()]
+        response = self.call(lambda: self.params.set_parameters(parameters), f"set_parameters {values}", timeout)
+        return list(response.results)
 
     def get(self, name: str, timeout: float) -> Any:
-        future = self.params.get_parameters([name])
-        self.wait(future.done, f"get_parameters {name}", timeout)
-        return Parameter.from_parameter_msg(ParameterMsg(name=name, value=future.result().values[0])).value
+        response = self.call(lambda: self.params.get_parameters([name]), f"get_parameters {name}", timeout)
+        return Parameter.from_parameter_msg(ParameterMsg(name=name, value=response.values[0])).value
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=5)
