@@ -149,6 +149,23 @@ def _heads(d_model: int) -> int:
     return 1
 
 
+INPUT_CONV = "backbone.conv1.weight"
+
+
+def with_depth_input(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """An RGB (3-channel) state dict made to fit the RGB-D teacher of the same widths: the first
+    convolution gets a zero kernel for the depth channel, so the teacher starts as exactly the RGB
+    network (same matches) and learns what depth adds (the paper's teacher and student share one
+    architecture)."""
+    weight = state[INPUT_CONV]
+    if weight.shape[1] != 3:
+        raise CheckpointError(f"with_depth_input wants an RGB checkpoint; its first convolution has "
+                              f"{weight.shape[1]} input channels")
+    out = dict(state)
+    out[INPUT_CONV] = torch.cat([weight, weight.new_zeros(weight.shape[0], 1, *weight.shape[2:])], dim=1)
+    return out
+
+
 def load_into(model: torch.nn.Module, state: Mapping[str, Tensor], path: Union[str, Path]) -> None:
     """Strict load that lists every missing, unexpected and mis-shaped key in one error."""
     own = model.state_dict()

@@ -93,6 +93,43 @@ def test_fine_tune_starts_from_init_weights_on_mix_v2(tmp_path: Path) -> None:
     assert any(not torch.equal(tuned.net.state_dict()[k], v) for k, v in params(source.net.state_dict()).items())
 
 
+def test_teacher_starts_from_an_rgb_student_of_its_widths_and_learns_the_depth_channel(tmp_path: Path) -> None:
+    """A teacher `--init` from an RGB student: every tensor is the student's, the depth kernel of the first
+    convolution is zero (so it matches exactly as the student does), and training moves that kernel."""
+    from stfm_core.model import STFMNet
+    from stfm_core.preprocess import normalise_images
+    torch.set_num_threads(1)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "student"), max_steps=1, role="student", use_mqd=False,
+                        use_attentive=False, **SMALL)).run()
+    student_path = tmp_path / "student" / "model.pt"
+    teacher = Trainer(TrainConfig(out_dir=str(tmp_path / "teacher"), max_steps=1, role="teacher",
+                                  init_checkpoint=str(student_path), **SMALL))
+    student_state = read_file(student_path)["model"]
+    teacher_state = teacher.net.state_dict()
+    for k, v in student_state.items():
+        if k == "backbone.conv1.weight":
+            assert torch.equal(teacher_state[k][:, :3], v) and not teacher_state[k][:, 3].any()
+        else:
+            assert torch.equal(teacher_state[k], v), k
+    student = STFMNet(teacher.net.config.replace(in_channels=3))
+    student.load_state_dict(student_state)
+    student.eval()
+    teacher.net.eval()
+    generator = torch.Generator().manual_seed(3)
+    rgb0, rgb1 = torch.rand(2, 1, 3, 120, 160, generator=generator)
+    depth = 1 + 4 * torch.rand(1, 120, 160, generator=generator)
+    with torch.no_grad():  # the coarse confidences (a tiny 1-step net has no match above threshold)
+        plain = student.score(student.encode(normalise_images(rgb0, 3), normalise_images(rgb1, 3))).conf
+        rgbd = teacher.net.score(teacher.net.encode(normalise_images(rgb0, 4, depth),
+                                                    normalise_images(rgb1, 4, depth))).conf
+    # equal up to float rounding (a 4-channel kernel, channels_last in the trainer)
+    assert plain.shape == (1, 300, 300) and plain.max() > 0.5
+    torch.testing.assert_close(rgbd, plain, rtol=0, atol=1e-4)
+    teacher.run()
+    assert teacher.net.state_dict()["backbone.conv1.weight"][:, 3].abs().sum() > 0
+    assert read_file(tmp_path / "teacher" / "model.pt")["config"]["in_channels"] == 4
+
+
 def test_freeze_batchnorm_keeps_the_statistics_and_trains_the_rest(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)

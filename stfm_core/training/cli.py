@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("role", choices=["teacher", "student"])
     p.add_argument("--out", required=True, help="run directory: last.ckpt (full state), model.pt, log.csv")
     p.add_argument("--teacher", help="teacher checkpoint for distillation (student)")
-    p.add_argument("--init", help="fine-tune: start from this checkpoint (same architecture as --model)")
+    p.add_argument("--init", help="fine-tune: start from this checkpoint (same architecture as --model; a teacher "
+                   "may start from an RGB student of the same widths, the depth channel at zero)")
     p.add_argument("--unimodal", action="store_true", help="student without teacher (ground truth only)")
     p.add_argument("--freeze-bn", action="store_true",
                    help="fine-tune: BatchNorm layers in eval mode (their statistics stay the --init weights')")

@@ -49,7 +49,9 @@ class TrainConfig:
     model: str = "lite"
     out_dir: str = "runs/teacher"
     teacher_checkpoint: Optional[str] = None
-    init_checkpoint: Optional[str] = None  # fine-tune: start from these weights (same architecture)
+    # fine-tune: start from these weights (same architecture; a teacher may start from an RGB student of its
+    # widths, see checkpoints.with_depth_input)
+    init_checkpoint: Optional[str] = None
     # Fine-tune with every BatchNorm in eval mode: its statistics stay those of the init weights (batches
     # of 4 at a few sizes move them away from what inference then uses).
     freeze_batchnorm: bool = False
@@ -162,8 +164,11 @@ class Trainer:
         # channels_last: oneDNN's convolutions (forward and backward) run ~25% faster on it on CPU
         self.net = STFMNet(model_cfg)
         if cfg.init_checkpoint:
-            checkpoints.load_into(self.net, checkpoints.load_checkpoint(cfg.init_checkpoint).state_dict,
-                                  cfg.init_checkpoint)
+            loaded = checkpoints.load_checkpoint(cfg.init_checkpoint)
+            state = loaded.state_dict
+            if model_cfg.in_channels == 4 and loaded.config.in_channels == 3:
+                state = checkpoints.with_depth_input(state)  # a teacher at the student's widths
+            checkpoints.load_into(self.net, state, cfg.init_checkpoint)
         # (torch's stubs leave memory_format out of Module.to's overloads; Module.to takes it)
         self.net.to(self.device, memory_format=torch.channels_last)  # type: ignore[call-overload]
         teacher = self._load_teacher() if cfg.role == "student" and (cfg.use_mqd or cfg.use_attentive) else None

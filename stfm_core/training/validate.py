@@ -32,6 +32,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES,
                         help="families to run (default: all)")
     parser.add_argument("--texture-dir")
+    parser.add_argument("--match-threshold", type=float,
+                        help="theta_c for every checkpoint (default: each one's own setting)")
     args = parser.parse_args(argv)
     families = args.family or list(VALIDATION_FAMILIES)
     networks = []
@@ -40,7 +42,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         if not path:
             parser.error(f"--checkpoint wants NAME=PATH, got {spec!r}")
         try:
-            loaded = checkpoints.load_checkpoint(path)
+            overrides = {} if args.match_threshold is None else {"match_threshold": args.match_threshold}
+            loaded = checkpoints.load_checkpoint(path, **overrides)
             net = STFMNet(loaded.config)
             checkpoints.load_into(net, loaded.state_dict, path)
         except StfmError as exc:
