@@ -155,6 +155,15 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
                         text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr
     assert "| tiny | rooms_v1 | 1 |" in ok.stdout and "Warning" not in ok.stderr
+    # --match-threshold overrides every checkpoint's theta_c: at 0 each mutual nearest pair is a match
+    every = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}", "--match-threshold",
+                            "0"], capture_output=True, text=True, timeout=300)
+    assert every.returncode == 0, every.stderr
+    assert float(every.stdout.strip().splitlines()[-1].strip("| ").split("|")[-1]) > 0
+    out_of_range = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}",
+                                   "--match-threshold", "1.5"], capture_output=True, text=True, timeout=300)
+    assert out_of_range.returncode == 2 and "match_threshold" in out_of_range.stderr
+    assert "Traceback" not in out_of_range.stderr
     for bad in (tmp_path / "missing.pt", tmp_path / "corrupt.pt"):
         refused = subprocess.run([*command, "--checkpoint", f"x={bad}"], capture_output=True, text=True, timeout=300)
         assert refused.returncode == 2 and refused.stderr.startswith("error:") and "Traceback" not in refused.stderr
