@@ -7,6 +7,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -154,7 +156,7 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
     ok = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}"], capture_output=True,
                         text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr
-    assert "| tiny | rooms_v1 | 1 |" in ok.stdout and "Warning" not in ok.stderr
+    assert "| tiny | rooms_v1 | 160x120 | 1 |" in ok.stdout and "Warning" not in ok.stderr
     # --match-threshold overrides every checkpoint's theta_c: at 0 each mutual nearest pair is a match
     every = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}", "--match-threshold",
                             "0"], capture_output=True, text=True, timeout=300)
@@ -168,6 +170,41 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
         refused = subprocess.run([*command, "--checkpoint", f"x={bad}"], capture_output=True, text=True, timeout=300)
         assert refused.returncode == 2 and refused.stderr.startswith("error:") and "Traceback" not in refused.stderr
         assert refused.stdout == ""
+
+
+def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path: Path) -> None:
+    """`--suite`: every family at 640x480 plus streets and corridors at 640x192, and the rule's verdict for
+    each candidate against the first checkpoint (nowhere more than 3 points behind at AUC@10)."""
+    from stfm_core.training.validate import promotion_verdicts
+    from stfm_core.training.validation import PROMOTION_SUITE
+    verdicts = promotion_verdicts({"base": [50.0, 60.0], "close": [47.5, 70.0], "worse": [46.0, 90.0]},
+                                  ["rooms 640x480", "street 640x192"])
+    assert "close: met (worst rooms 640x480 -2.5); mean AUC@10 58.8 against 55.0" in verdicts
+    assert "worse: NOT met (worst rooms 640x480 -4.0)" in verdicts
+    torch.set_num_threads(1)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "run"), max_steps=1, role="student", use_mqd=False,
+                        use_attentive=False, **SMALL)).run()
+    model = tmp_path / "run" / "model.pt"
+    command = [sys.executable, "-m", "stfm_core.training.validate", "--suite", "--pairs", "1", "--checkpoint",
+               f"a={model}", "--checkpoint", f"b={model}"]
+    no_photos = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert no_photos.returncode == 2 and "--texture-dir" in no_photos.stderr and "Traceback" not in no_photos.stderr
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):  # smooth random colour fields: texture enough to match on
+        field = cv2.resize(rng.integers(0, 256, (24, 32, 3), dtype=np.uint8), (640, 480), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(photos / f"{k}.png"), field)
+    out = subprocess.run([*command, "--texture-dir", str(photos)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    rows = [line for line in out.stdout.splitlines() if line.startswith("| a |") or line.startswith("| b |")]
+    assert len(rows) == 2 * len(PROMOTION_SUITE) == 14
+    assert "| a | street | 640x192 | 1 |" in out.stdout
+    assert "b: met (worst" in out.stdout and "+0.0)" in out.stdout  # the same weights: level everywhere
+    twice = subprocess.run([sys.executable, "-m", "stfm_core.training.validate", "--suite", "--texture-dir",
+                            str(photos), "--checkpoint", f"a={model}", "--checkpoint", f"a={model}"],
+                           capture_output=True, text=True, timeout=300)
+    assert twice.returncode == 2 and "given twice" in twice.stderr
 
 
 def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:

@@ -8,21 +8,23 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Optional
 
 import torch
 
 from .. import checkpoints
+from ..data.textures import photo_paths
 from ..errors import StfmError
 from ..model import STFMNet
-from .validation import VALIDATION_FAMILIES, validate
+from .validation import PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
 
 
 def main(argv: Optional[list[str]] = None) -> int:
     """Compare checkpoints on the held-out synthetic families (synthetic only: never the shared sets).
 
-    python -m stfm_core.training.validate --checkpoint old=stfm_core/weights/student_lite.pt \
-        --checkpoint new=runs/x/model.pt --size 640 480 --pairs 24 --texture-dir ../shared/data/train-photos
+    python -m stfm_core.training.validate --checkpoint embedded=stfm_core/weights/student_lite.pt \
+        --checkpoint new=runs/x/model.pt --suite --pairs 96 --texture-dir ../shared/data/train-photos
     """
     parser = argparse.ArgumentParser(prog="python -m stfm_core.training.validate", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -34,13 +36,26 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--texture-dir")
     parser.add_argument("--match-threshold", type=float,
                         help="theta_c for every checkpoint (default: each one's own setting)")
+    parser.add_argument("--suite", action="store_true",
+                        help="the promotion suite (every family at 640x480, streets and corridors also at 640x192) "
+                             "instead of --family / --size; the first checkpoint is the baseline the others are "
+                             "judged against by the promotion rule")
     args = parser.parse_args(argv)
-    families = args.family or list(VALIDATION_FAMILIES)
-    networks = []
+    if args.suite and args.family:
+        parser.error("--suite runs its own families; leave out --family")
+    runs = (list(PROMOTION_SUITE) if args.suite
+            else [(family, args.size[0], args.size[1]) for family in args.family or VALIDATION_FAMILIES])
+    if args.texture_dir is not None and not photo_paths(Path(args.texture_dir)):
+        parser.error(f"--texture-dir {args.texture_dir}: no photos (.png / .jpg) there")
+    if args.texture_dir is None and any(family.startswith("photo_planes") for family, _, _ in runs):
+        parser.error("the photo-plane family renders photos: give --texture-dir (e.g. ../shared/data/train-photos)")
+    networks: list[tuple[str, STFMNet]] = []
     for spec in args.checkpoint:  # all loaded before the first (slow) family, so a bad path fails at once
         name, _, path = spec.partition("=")
         if not path:
             parser.error(f"--checkpoint wants NAME=PATH, got {spec!r}")
+        if name in (known for known, _ in networks):
+            parser.error(f"--checkpoint name {name!r} is given twice")
         try:
             overrides = {} if args.match_threshold is None else {"match_threshold": args.match_threshold}
             loaded = checkpoints.load_checkpoint(path, **overrides)
@@ -50,15 +65,34 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         networks.append((name, net))
-    print("| checkpoint | family | pairs | AUC@5 | AUC@10 | AUC@20 | precision | matches |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| checkpoint | family | size | pairs | AUC@5 | AUC@10 | AUC@20 | precision | matches |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+    auc10: dict[str, list[float]] = {}
     for name, net in networks:
-        for family in families:
-            r = validate(net, args.pairs, args.size[0], args.size[1], args.texture_dir, torch.device("cpu"), family,
-                         progress=f"{name} {family}")
-            print(f"| {name} | {family} | {args.pairs} | {r['val_auc5']:.1f} | {r['val_auc10']:.1f} | "
-                  f"{r['val_auc20']:.1f} | {r['val_precision']:.1f} | {r['val_matches']:.0f} |", flush=True)
+        for family, width, height in runs:
+            r = validate(net, args.pairs, width, height, args.texture_dir, torch.device("cpu"), family,
+                         progress=f"{name} {family} {width}x{height}")
+            auc10.setdefault(name, []).append(r["val_auc10"])
+            print(f"| {name} | {family} | {width}x{height} | {args.pairs} | {r['val_auc5']:.1f} | "
+                  f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {r['val_precision']:.1f} | "
+                  f"{r['val_matches']:.0f} |", flush=True)
+    if args.suite and len(networks) > 1:
+        print(promotion_verdicts(auc10, [f"{family} {w}x{h}" for family, w, h in runs]))
     return 0
+
+
+def promotion_verdicts(auc10: dict[str, list[float]], labels: list[str]) -> str:
+    """The promotion rule per candidate against the first (baseline) checkpoint: nowhere more than
+    PROMOTION_MAX_LOSS points behind at AUC@10, and the mean AUC@10 of the suite beside the baseline's."""
+    (base_name, base), *candidates = auc10.items()
+    lines = [f"promotion rule: nowhere more than {PROMOTION_MAX_LOSS:g} points behind {base_name} at AUC@10"]
+    for name, values in candidates:
+        deltas = [v - b for v, b in zip(values, base)]
+        worst = min(range(len(deltas)), key=deltas.__getitem__)
+        met = deltas[worst] >= -PROMOTION_MAX_LOSS
+        lines.append(f"  {name}: {'met' if met else 'NOT met'} (worst {labels[worst]} {deltas[worst]:+.1f}); "
+                     f"mean AUC@10 {sum(values) / len(values):.1f} against {sum(base) / len(base):.1f}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
