@@ -278,6 +278,23 @@ def test_mix_v2_draws_the_new_families() -> None:
     assert [p.image0.shape[1] for p in pairs] == [96, 96, 128, 128] * 3, "one size per micro-batch, cycling"
     names = [SeedDataset([(96, 72)], None)[i].name for i in range(3)]
     assert names == [f"synthetic_{sample_seed(i)}" for i in range(3)]
+    fresh = [SeedDataset([(96, 72)], None, first_sample=20_000)[i].name for i in range(3)]
+    assert fresh == [f"synthetic_{sample_seed(20_000 + i)}" for i in range(3)], "a fine-tune's pairs start at K"
+    assert not set(fresh) & {f"synthetic_{sample_seed(i)}" for i in range(20_000)}, "and none was seen before K"
+
+
+
+def test_first_sample_flag_reaches_the_config_and_refuses_indices_outside_the_seed_space(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from stfm_core.training.cli import build_parser, config_from_args
+    parser = build_parser()
+    fresh = parser.parse_args(["student", "--out", "x", "--first-sample", "20000"])
+    assert config_from_args(fresh).first_sample == 20_000
+    assert config_from_args(parser.parse_args(["student", "--out", "x"])).first_sample == 0
+    for bad in ("-1", "1000000", "ten"):
+        with pytest.raises(SystemExit) as refused:
+            parser.parse_args(["student", "--out", "x", "--first-sample", bad])
+        assert refused.value.code == 2 and "--first-sample" in capsys.readouterr().err
 
 
 DDP_SCRIPT = textwrap.dedent("""

@@ -7,7 +7,7 @@ import dataclasses
 from typing import Optional
 
 from ..data.mixture import MIXES
-from .trainer import TrainConfig, Trainer, init_distributed
+from .trainer import TRAIN_SEED_SPACE, TrainConfig, Trainer, init_distributed
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -19,6 +19,17 @@ def _size(text: str) -> tuple[int, int]:
     if width < 64 or height < 64 or width % 8 or height % 8:
         raise argparse.ArgumentTypeError(f"size {text!r}: both sides must be >= 64 and multiples of 8")
     return width, height
+
+
+def _sample_index(text: str) -> int:
+    """'20000' -> 20000, a sample index of the training seed space"""
+    try:
+        index = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= index < TRAIN_SEED_SPACE:
+        raise argparse.ArgumentTypeError(f"{index} is outside 0 ... {TRAIN_SEED_SPACE - 1} (the training seeds)")
+    return index
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-minutes", type=float, default=3.0)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--seed", type=int, default=66)
+    p.add_argument("--first-sample", type=_sample_index, default=0, metavar="K",
+                   help="sample k of the run is synthetic seed sample_seed(K + k): a fine-tune with K at or above "
+                   "the pairs its --init has seen trains on pairs that model never saw (default 0)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt if it exists")
     return p
 
@@ -68,7 +82,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        val_every=args.val_every, val_pairs=args.val_pairs, texture_dir=args.texture_dir,
                        photo_fraction=args.photo_fraction,
                        data_mix=args.data_mix, size_cycle=tuple(args.size_cycle),
-                       workers=args.workers, seed=args.seed)
+                       workers=args.workers, seed=args.seed, first_sample=args.first_sample)
 
 
 def main(argv: Optional[list[str]] = None) -> int:

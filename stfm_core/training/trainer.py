@@ -77,6 +77,7 @@ class TrainConfig:
     data_mix: str = "v1"  # see data/mixture.py: v1 rooms + photo planes, v2 adds the real sets' conditions
     workers: int = 1
     seed: int = 66
+    first_sample: int = 0  # sample k of the run is seed sample_seed(first_sample + k): fine-tunes can see fresh pairs
     mqd_temperature: float = 2.0
     coarse_percent: float = 0.2
 
@@ -110,16 +111,16 @@ class SeedDataset(Dataset):
     index (exact resume). Renderers are made lazily, once per worker."""
 
     def __init__(self, sizes: Sequence[tuple[int, int]], texture_dir: Optional[str], photo_fraction: float = 0.0,
-                 mix: str = "v1", batch_size: int = 1) -> None:
+                 mix: str = "v1", batch_size: int = 1, first_sample: int = 0) -> None:
         self.mixtures = [TrainingMixture(size, texture_dir, mix, photo_fraction) for size in sizes]
-        self.batch_size = batch_size
+        self.batch_size, self.first_sample = batch_size, first_sample
 
     def __len__(self) -> int:
         return 2**62
 
     def __getitem__(self, index: int) -> RGBDPair:
         mixture = self.mixtures[(index // self.batch_size) % len(self.mixtures)]
-        return mixture.render_pair(sample_seed(index))
+        return mixture.render_pair(sample_seed(self.first_sample + index))
 
 
 class StepSampler(Sampler[int]):
@@ -231,7 +232,7 @@ class Trainer:
                 "pairs_seen": self.pairs_seen, "wall_time_s": round(self.wall_s, 1), "global_batch": cfg.global_batch,
                 "image_size": [cfg.width, cfg.height],
                 "size_cycle": [list(size) for size in cfg.size_cycle], "precision": cfg.precision,
-                "data_mix": cfg.data_mix,
+                "data_mix": cfg.data_mix, "first_sample": cfg.first_sample,
                 "data": data, "device": str(self.device), "world_size": self.world}
 
     def resume(self) -> bool:
@@ -250,7 +251,8 @@ class Trainer:
         cfg = self.cfg
         sampler = StepSampler(self.step, cfg.batch_size, cfg.accumulate, self.rank, self.world)
         sizes = cfg.size_cycle or ((cfg.width, cfg.height),)
-        dl = DataLoader(SeedDataset(sizes, cfg.texture_dir, cfg.photo_fraction, cfg.data_mix, cfg.batch_size),
+        dl = DataLoader(SeedDataset(sizes, cfg.texture_dir, cfg.photo_fraction, cfg.data_mix, cfg.batch_size,
+                                    cfg.first_sample),
                         batch_size=cfg.batch_size,
                         sampler=sampler, num_workers=cfg.workers, collate_fn=collate_pairs,
                         persistent_workers=cfg.workers > 0, prefetch_factor=4 if cfg.workers > 0 else None)
@@ -358,4 +360,4 @@ def init_distributed() -> Optional[torch.device]:
     return torch.device("cpu")
 
 
-__all__ = ["TrainConfig", "Trainer", "init_distributed", "sample_seed"]
+__all__ = ["TRAIN_SEED_SPACE", "TrainConfig", "Trainer", "init_distributed", "sample_seed"]
