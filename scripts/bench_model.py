@@ -11,12 +11,15 @@ Rows:
     threshold 0 (every mutual nearest pair goes through the fine stage), interleaved against drift;
   * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
     subprocess: peak RSS (resource.getrusage ru_maxrss) and ms per megapixel;
-  * with --profile: the top operators of one lite fp32 `Matcher.match` (torch.profiler).
+  * with --profile: the top operators of one lite fp32 `Matcher.match` (torch.profiler);
+  * with --flops: the arithmetic of one lite fp32 `Matcher.match` (torch's FlopCounterMode, per top-level
+    module), the rate in GFLOP/s the 3 pairs/s target needs and the rate the fp32 row above achieved.
 Targets: lite >= 3 pairs/s fp32 and >= 5 bf16; full ours <= 0.5x kornia; 1600x1200 peak RSS < 4 GB and
 ms/MP not above the dense path's at 1280x960. Timings are medians after a warm-up; on a shared machine
 they are pessimistic.
 
-    .venv/bin/python scripts/bench_model.py [--threads 0] [--repeats 5] [--profile] [--skip-full] [--skip-memory]
+    .venv/bin/python scripts/bench_model.py [--threads 0] [--repeats 5] [--profile] [--flops] [--skip-full]
+        [--skip-memory]
 """
 
 from __future__ import annotations
@@ -202,12 +205,35 @@ def profile(student: Matcher, pair: tuple[np.ndarray, np.ndarray], top: int = 15
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))
 
 
+def flop_count(student: Matcher, pair: tuple[np.ndarray, np.ndarray], fp32_ms: float) -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+    counter = FlopCounterMode(display=False, depth=3)
+    with counter:
+        student.match(*pair)
+    total = counter.get_total_flops()
+    print(f"arithmetic of one lite fp32 Matcher.match at 640x480: {total / 1e9:.1f} GFLOP "
+          "(matmul and convolution FLOPs, 2 per multiply-add)")
+    counts = counter.get_flop_counts()
+    # the backbone is the only user of convolutions; the module tracker leaves some of its layers out of
+    # its own entry, so it is counted by operator
+    backbone = sum(flops for op, flops in counts["Global"].items() if "convolution" in str(op))
+    parts = {"backbone (ResNet-FPN, both images)": backbone}
+    for name in ("STFMNet.loftr_coarse", "STFMNet.fine_preprocess", "STFMNet.loftr_fine"):
+        parts[name] = sum(counts.get(name, {}).values())
+    parts["the rest (coarse similarity, streamed)"] = total - sum(parts.values())
+    for name, flops in sorted(parts.items(), key=lambda kv: -kv[1]):
+        print(f"  {name:40s} {flops / 1e9:6.2f} GFLOP")
+    print(f"  3 pairs/s needs {3 * total / 1e9:.0f} GFLOP/s; the fp32 row above ran at "
+          f"{total / 1e6 / fp32_ms:.0f} GFLOP/s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=0,
                     help="torch threads (0 = the Matcher's auto: one per core less one); a row with the other count")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--profile", action="store_true", help="print the top operators of one lite match")
+    ap.add_argument("--flops", action="store_true", help="count the arithmetic of one lite match")
     ap.add_argument("--skip-full", action="store_true", help="skip full vs kornia")
     ap.add_argument("--skip-memory", action="store_true", help="skip the high-resolution subprocess rows")
     ap.add_argument("--child", nargs=2, type=int, metavar=("W", "H"), help=argparse.SUPPRESS)
@@ -222,6 +248,8 @@ def main() -> None:
     lite_ms, student, pair = bench_lite(args.repeats, args.threads)
     if args.profile:
         profile(student, pair)
+    if args.flops:
+        flop_count(student, pair, lite_ms["fp32"])
     ratio = None if args.skip_full else bench_full_vs_kornia(args.repeats, args.threads)
     memory = None if args.skip_memory else bench_memory(args.threads)
     print("targets")
