@@ -12,8 +12,9 @@ Rows:
   * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
     subprocess: peak RSS (resource.getrusage ru_maxrss) and ms per megapixel;
   * with --profile: the top operators of one lite fp32 `Matcher.match` (torch.profiler);
-  * with --flops: the arithmetic of one lite fp32 `Matcher.match` (torch's FlopCounterMode, per top-level
-    module), the rate in GFLOP/s the 3 pairs/s target needs and the rate the fp32 row above achieved.
+  * with --flops: the arithmetic of one lite fp32 `Matcher.match` (torch's FlopCounterMode: the backbone by
+    its convolutions, the transformers by module, the coarse similarity as the rest), the rate in GFLOP/s
+    the 3 pairs/s target needs and the rate the fp32 row above achieved.
 Targets: lite >= 3 pairs/s fp32 and >= 5 bf16; full ours <= 0.5x kornia; 1600x1200 peak RSS < 4 GB and
 ms/MP not above the dense path's at 1280x960. Timings are medians after a warm-up; on a shared machine
 they are pessimistic.

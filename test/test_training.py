@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from stfm_core.checkpoints import read_file
+from stfm_core.checkpoints import INPUT_CONV, read_file
 from stfm_core.training import TrainConfig, Trainer
 from stfm_core.training.trainer import SeedDataset, StepSampler, lr_factor, sample_seed
 
@@ -109,7 +109,7 @@ def test_teacher_starts_from_an_rgb_student_of_its_widths_and_learns_the_depth_c
     student_state = read_file(student_path)["model"]
     teacher_state = teacher.net.state_dict()
     for k, v in student_state.items():
-        if k == "backbone.conv1.weight":
+        if k == INPUT_CONV:
             assert torch.equal(teacher_state[k][:, :3], v) and not teacher_state[k][:, 3].any()
         else:
             assert torch.equal(teacher_state[k], v), k
@@ -128,7 +128,7 @@ def test_teacher_starts_from_an_rgb_student_of_its_widths_and_learns_the_depth_c
     assert plain.shape == (1, 300, 300) and plain.max() > 0.5
     torch.testing.assert_close(rgbd, plain, rtol=0, atol=1e-4)
     teacher.run()
-    assert teacher.net.state_dict()["backbone.conv1.weight"][:, 3].abs().sum() > 0
+    assert teacher.net.state_dict()[INPUT_CONV][:, 3].abs().sum() > 0
     assert read_file(tmp_path / "teacher" / "model.pt")["config"]["in_channels"] == 4
 
 
@@ -281,7 +281,6 @@ def test_mix_v2_draws_the_new_families() -> None:
     fresh = [SeedDataset([(96, 72)], None, first_sample=20_000)[i].name for i in range(3)]
     assert fresh == [f"synthetic_{sample_seed(20_000 + i)}" for i in range(3)], "a fine-tune's pairs start at K"
     assert not set(fresh) & {f"synthetic_{sample_seed(i)}" for i in range(20_000)}, "and none was seen before K"
-
 
 
 def test_first_sample_flag_reaches_the_config_and_refuses_indices_outside_the_seed_space(
