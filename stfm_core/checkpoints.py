@@ -118,22 +118,30 @@ def infer_config(state: Mapping[str, Tensor], path: Union[str, Path] = "<state d
                                   f"(found e.g. {sorted(state)[:5]})")
         return tuple(state[key].shape)
 
-    conv1 = shape("backbone.conv1.weight")
-    dims = (shape("backbone.layer1.0.conv1.weight")[0], shape("backbone.layer2.0.conv1.weight")[0],
-            shape("backbone.layer3.0.conv1.weight")[0])
+    if "backbone.block_fusion.2.weight" in state:  # XFeat's CNN (stfm_core.model.xfeat): grey in, 3 taken
+        backbone, in_channels = "xfeat", 3
+        dims = (shape("backbone.layer1_outconv2.3.weight")[0], shape("backbone.layer1_outconv.weight")[0],
+                shape("backbone.layer3_outconv.weight")[0])
+        initial_dim = dims[0]
+    else:
+        backbone = "resnet_fpn"
+        in_channels, initial_dim = shape("backbone.conv1.weight")[1], shape("backbone.conv1.weight")[0]
+        dims = (shape("backbone.layer1.0.conv1.weight")[0], shape("backbone.layer2.0.conv1.weight")[0],
+                shape("backbone.layer3.0.conv1.weight")[0])
     coarse = _count_layers(state, "loftr_coarse.layers.")
     fine = _count_layers(state, "loftr_fine.layers.")
     if coarse % 2 or fine % 2 or coarse == 0 or fine == 0:
         raise CheckpointError(f"{path}: expected pairs of self/cross layers, found {coarse} coarse and {fine} fine")
     d_coarse, d_fine = dims[2], dims[0]
-    return ModelConfig(in_channels=conv1[1], initial_dim=conv1[0], block_dims=dims, coarse_layers=coarse // 2,
-                       fine_layers=fine // 2, coarse_nhead=_heads(d_coarse), fine_nhead=_heads(d_fine),
+    return ModelConfig(in_channels=in_channels, initial_dim=initial_dim, block_dims=dims, backbone=backbone,
+                       coarse_layers=coarse // 2, fine_layers=fine // 2, coarse_nhead=_heads(d_coarse),
+                       fine_nhead=_heads(d_fine),
                        concat_coarse_feat="fine_preprocess.merge_feat.weight" in state)
 
 
 def _architecture(config: ModelConfig) -> dict[str, Any]:
-    return {k: getattr(config, k) for k in ("in_channels", "initial_dim", "block_dims", "coarse_layers",
-                                            "fine_layers", "concat_coarse_feat")}
+    return {k: getattr(config, k) for k in ("in_channels", "initial_dim", "block_dims", "backbone",
+                                            "coarse_layers", "fine_layers", "concat_coarse_feat")}
 
 
 def _count_layers(state: Mapping[str, Tensor], prefix: str) -> int:

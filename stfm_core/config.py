@@ -14,6 +14,8 @@ from typing import Any, Mapping
 from .errors import InputError
 from .settings import SETTINGS, MatchSettings
 
+BACKBONES = ("resnet_fpn", "xfeat")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -23,7 +25,9 @@ class ModelConfig:
     4 RGB-D = teacher), `initial_dim` and `block_dims` (backbone widths; the coarse transformer works at
     `block_dims[2]` channels and the fine one at `block_dims[0]`), layer counts and head counts,
     `temp_bug_fix` (False reproduces the positional encoding the released checkpoints were trained with),
-    `concat_coarse_feat`, `dsmax_temperature` (tau of the dual softmax the model was trained with).
+    `concat_coarse_feat`, `dsmax_temperature` (tau of the dual softmax the model was trained with),
+    `backbone`: "resnet_fpn" (LoFTR's) or "xfeat" (XFeat's pretrained CNN bottom-up, stfm_core.model.xfeat;
+    RGB or grey only, `initial_dim` unused).
 
     `match`: the `MatchSettings` a `Matcher` of this model starts with (stfm_core.settings defines them,
     their ranges and defaults); `replace` and `from_dict` take their names too. The network and the
@@ -40,12 +44,17 @@ class ModelConfig:
     temp_bug_fix: bool = True
     concat_coarse_feat: bool = True
     dsmax_temperature: float = 0.1
+    backbone: str = "resnet_fpn"
     match: MatchSettings = MatchSettings()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "block_dims", tuple(int(d) for d in self.block_dims))
         if self.in_channels not in (1, 3, 4):
             raise InputError(f"in_channels must be 1, 3 or 4, got {self.in_channels}")
+        if self.backbone not in BACKBONES:
+            raise InputError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        if self.backbone == "xfeat" and self.in_channels == 4:
+            raise InputError("the xfeat backbone takes RGB or grey images, not RGB-D (a teacher needs resnet_fpn)")
         if len(self.block_dims) != 3:
             raise InputError(f"block_dims needs three widths, got {self.block_dims}")
         if self.initial_dim != self.block_dims[0]:
@@ -123,7 +132,11 @@ SLIM = ModelConfig(coarse_layers=2)
 LITE = ModelConfig(initial_dim=24, block_dims=(24, 32, 96), coarse_layers=2, coarse_nhead=8,
                    fine_layers=1, fine_nhead=4)
 
-PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE}
+# The lite widths on XFeat's pretrained CNN: the lite student's top-down, transformers and fine stage fit it
+# unchanged (stfm_core.training.xfeat_init builds it from them).
+LITE_XFEAT = dataclasses.replace(LITE, backbone="xfeat")
+
+PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE, "lite_xfeat": LITE_XFEAT}
 
 
 def preset(name: str) -> ModelConfig:

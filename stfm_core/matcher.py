@@ -167,7 +167,8 @@ class Matcher:
                            out(m.keypoints1_c * s1), out(m.expec_f[:, 2]))
 
     def __repr__(self) -> str:
-        return (f"Matcher(in_channels={self.config.in_channels}, block_dims={self.config.block_dims}, "
+        return (f"Matcher(backbone={self.config.backbone}, in_channels={self.config.in_channels}, "
+                f"block_dims={self.config.block_dims}, "
                 f"coarse_layers={self.config.coarse_layers}, threshold={self.match_threshold}, "
                 f"window={self.window_size}, device={self.device}, precision={self.precision})")
 

@@ -78,43 +78,27 @@ class Pyramid(NamedTuple):
         return Pyramid(h0, q0, c0), Pyramid(h1, q1, c1)
 
 
-class ResNetFPN(nn.Module):
-    """(B, in_channels, H, W) -> coarse (B, block_dims[2], H/8, W/8), fine (B, block_dims[0], H/2, W/2).
+class TopDownFPN(nn.Module):
+    """The top-down (fine) branch shared by the backbones: from a Pyramid to the fine map
+    (B, block_dims[0], H/2, W/2). Subclasses build the bottom-up part and call `_build_top_down` with the
+    channel counts of their Pyramid's half and quarter maps (`bias`: whether the 1x1 convolutions that read
+    them have one; LoFTR's do not)."""
 
-    H and W must be multiples of 8.
-    """
-
-    def __init__(self, in_channels: int, initial_dim: int, block_dims: tuple[int, int, int]) -> None:
-        super().__init__()
+    def _build_top_down(self, half_in: int, quarter_in: int, block_dims: tuple[int, int, int],
+                        bias: bool = False) -> None:
         d1, d2, d3 = block_dims
-        self.conv1 = nn.Conv2d(in_channels, initial_dim, kernel_size=7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(initial_dim)
-        self.relu = nn.ReLU(inplace=True)
-        self.layer1 = nn.Sequential(BasicBlock(initial_dim, d1, 1), BasicBlock(d1, d1, 1))  # 1/2
-        self.layer2 = nn.Sequential(BasicBlock(d1, d2, 2), BasicBlock(d2, d2, 1))  # 1/4
-        self.layer3 = nn.Sequential(BasicBlock(d2, d3, 2), BasicBlock(d3, d3, 1))  # 1/8
-        self.layer3_outconv = conv1x1(d3, d3)
-        self.layer2_outconv = conv1x1(d2, d3)
+        self.layer2_outconv = nn.Conv2d(quarter_in, d3, 1, bias=bias)
         self.layer2_outconv2 = nn.Sequential(conv3x3(d3, d3), nn.BatchNorm2d(d3), nn.LeakyReLU(), conv3x3(d3, d2))
-        self.layer1_outconv = conv1x1(d1, d2)
+        self.layer1_outconv = nn.Conv2d(half_in, d2, 1, bias=bias)
         self.layer1_outconv2 = nn.Sequential(conv3x3(d2, d2), nn.BatchNorm2d(d2), nn.LeakyReLU(), conv3x3(d2, d1))
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.constant_(m.weight, 1)
-                nn.init.constant_(m.bias, 0)
+
+    def bottom_up(self, x: Tensor) -> Pyramid:
+        raise NotImplementedError
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Dense coarse and fine maps (see the class docstring)."""
         pyramid = self.bottom_up(x)
         return pyramid.coarse, self.top_down(pyramid)
-
-    def bottom_up(self, x: Tensor) -> Pyramid:
-        """(B, in_channels, H, W) -> the Pyramid; this alone gives the coarse map."""
-        x1 = self.layer1(self.relu(conv_bn(self.conv1, self.bn1, x)))
-        x2 = self.layer2(x1)
-        return Pyramid(x1, x2, self.layer3_outconv(self.layer3(x2)))
 
     def top_down(self, pyramid: Pyramid, blocks: Optional[Tensor] = None) -> Tensor:
         """Fine map (B, d1, H/2, W/2) from a Pyramid.
@@ -140,6 +124,37 @@ class ResNetFPN(nn.Module):
             x2_out = _conv_pair_in_blocks(self.layer2_outconv2, up2, quarter_blocks, 2 * BLOCK_CELLS)
         up1 = self.layer1_outconv(pyramid.half) + _upsample2x(x2_out)
         return _conv_pair_in_blocks(self.layer1_outconv2, up1, blocks, 4 * BLOCK_CELLS)
+
+
+class ResNetFPN(TopDownFPN):
+    """(B, in_channels, H, W) -> coarse (B, block_dims[2], H/8, W/8), fine (B, block_dims[0], H/2, W/2).
+
+    H and W must be multiples of 8.
+    """
+
+    def __init__(self, in_channels: int, initial_dim: int, block_dims: tuple[int, int, int]) -> None:
+        super().__init__()
+        d1, d2, d3 = block_dims
+        self.conv1 = nn.Conv2d(in_channels, initial_dim, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(initial_dim)
+        self.relu = nn.ReLU(inplace=True)
+        self.layer1 = nn.Sequential(BasicBlock(initial_dim, d1, 1), BasicBlock(d1, d1, 1))  # 1/2
+        self.layer2 = nn.Sequential(BasicBlock(d1, d2, 2), BasicBlock(d2, d2, 1))  # 1/4
+        self.layer3 = nn.Sequential(BasicBlock(d2, d3, 2), BasicBlock(d3, d3, 1))  # 1/8
+        self.layer3_outconv = conv1x1(d3, d3)
+        self._build_top_down(d1, d2, block_dims)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.constant_(m.weight, 1)
+                nn.init.constant_(m.bias, 0)
+
+    def bottom_up(self, x: Tensor) -> Pyramid:
+        """(B, in_channels, H, W) -> the Pyramid; this alone gives the coarse map."""
+        x1 = self.layer1(self.relu(conv_bn(self.conv1, self.bn1, x)))
+        x2 = self.layer2(x1)
+        return Pyramid(x1, x2, self.layer3_outconv(self.layer3(x2)))
 
 
 def _conv_pair(convs: nn.Sequential, x: Tensor) -> Tensor:

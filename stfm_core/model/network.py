@@ -15,10 +15,11 @@ from torch import Tensor, nn
 
 from ..config import ModelConfig
 from .attention import FeatureTransformer
-from .backbone import Pyramid, ResNetFPN, windows_to_blocks
+from .backbone import Pyramid, ResNetFPN, TopDownFPN, windows_to_blocks
 from .coarse import CoarseMatches, CoarseScores, cell_keypoints, dual_softmax, select_matches, streamed_matches
 from .fine import FineWindows, expectation
 from .position import SinePositionEncoding
+from .xfeat import XFeatFPN
 
 COARSE_SCALE = 8  # coarse map = 1/8 of the input
 FINE_SCALE = 2  # fine map = 1/2 of the input
@@ -72,7 +73,8 @@ class STFMNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.backbone = ResNetFPN(config.in_channels, config.initial_dim, config.block_dims)
+        self.backbone: TopDownFPN = (XFeatFPN(config.block_dims) if config.backbone == "xfeat" else
+                                     ResNetFPN(config.in_channels, config.initial_dim, config.block_dims))
         self.pos_encoding = SinePositionEncoding(config.d_coarse, config.temp_bug_fix)
         self.loftr_coarse = FeatureTransformer(config.d_coarse, config.coarse_nhead,
                                                ["self", "cross"] * config.coarse_layers)

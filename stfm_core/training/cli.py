@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 from typing import Optional
 
+from ..config import PRESETS
 from ..data.mixture import MIXES
 from .trainer import TRAIN_SEED_SPACE, TrainConfig, Trainer, init_distributed
 
@@ -44,7 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--freeze-bn", action="store_true",
                    help="fine-tune: BatchNorm layers in eval mode (their statistics stay the --init weights')")
     p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
-    p.add_argument("--model", default="lite", choices=["lite", "slim", "full"])
+    p.add_argument("--freeze-pretrained", action="store_true",
+                   help="lite_xfeat: keep XFeat's pretrained CNN as released (no gradient, BatchNorm in eval mode)")
+    p.add_argument("--model", default="lite", choices=sorted(PRESETS),
+                   help="architecture preset; lite_xfeat: lite on XFeat's CNN (init: python -m "
+                   "stfm_core.training.xfeat_init)")
     p.add_argument("--steps", type=int, default=100_000, help="total optimiser steps (also the schedule length)")
     p.add_argument("--minutes", type=float, help="stop after this wall time (checkpoint written)")
     p.add_argument("--batch-size", type=int, default=4, help="pairs per process and accumulation step")
@@ -75,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(role=args.role, model=args.model, out_dir=args.out, teacher_checkpoint=args.teacher,
                        init_checkpoint=args.init, freeze_batchnorm=args.freeze_bn,
+                       freeze_pretrained=args.freeze_pretrained,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
                        batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
                        height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,

@@ -28,9 +28,10 @@ from ..config import preset
 from ..data.mixture import TrainingMixture
 from ..data.sample import PairBatch, RGBDPair, collate_pairs
 from ..distill import FrozenTeacher
-from ..errors import CheckpointError
+from ..errors import CheckpointError, InputError
 from ..losses import LossWeights
 from ..model import STFMNet
+from ..model.xfeat import XFeatFPN
 from .step import TrainingStep
 from .validation import validate
 
@@ -55,6 +56,9 @@ class TrainConfig:
     # Fine-tune with every BatchNorm in eval mode: its statistics stay those of the init weights (batches
     # of 4 at a few sizes move them away from what inference then uses).
     freeze_batchnorm: bool = False
+    # lite_xfeat: XFeat's pretrained CNN stays as released (no gradient, BatchNorm in eval mode); a few
+    # thousand synthetic pairs would only pull its MegaDepth features towards the renderer's look.
+    freeze_pretrained: bool = False
     use_mqd: bool = True
     use_attentive: bool = True
     batch_size: int = 4  # per process and per accumulation step
@@ -170,6 +174,9 @@ class Trainer:
             if model_cfg.in_channels == 4 and loaded.config.in_channels == 3:
                 state = checkpoints.with_depth_input(state)  # a teacher at the student's widths
             checkpoints.load_into(self.net, state, cfg.init_checkpoint)
+        self.frozen_modules = self._frozen_modules()
+        for module in self.frozen_modules:
+            module.requires_grad_(False)
         # (torch's stubs leave memory_format out of Module.to's overloads; Module.to takes it)
         self.net.to(self.device, memory_format=torch.channels_last)  # type: ignore[call-overload]
         teacher = self._load_teacher() if cfg.role == "student" and (cfg.use_mqd or cfg.use_attentive) else None
@@ -189,6 +196,13 @@ class Trainer:
             self.engine = DistributedDataParallel(
                 self.step_module, find_unused_parameters=True,
                 device_ids=[self.device.index] if self.device.type == "cuda" else None)
+
+    def _frozen_modules(self) -> list[torch.nn.Module]:
+        if not self.cfg.freeze_pretrained:
+            return []
+        if not isinstance(self.net.backbone, XFeatFPN):
+            raise InputError("--freeze-pretrained needs a model with a pretrained part (--model lite_xfeat)")
+        return self.net.backbone.pretrained_modules()
 
     def _load_teacher(self) -> FrozenTeacher:
         if not self.cfg.teacher_checkpoint:
@@ -269,6 +283,8 @@ class Trainer:
             for module in self.net.modules():
                 if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
                     module.eval()
+        for module in self.frozen_modules:
+            module.eval()
         self.optimizer.zero_grad(set_to_none=True)
         logged: dict[str, float] = {}
         for k, batch in enumerate(micro_batches):
