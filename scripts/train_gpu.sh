@@ -2,7 +2,9 @@
 # One prepared training run on a GPU machine, with that machine's own python3 and PYTHONPATH=. (no venv,
 # no package registry needed): fine-tune the student at 640x480 on data mix v2 for a fixed wall time,
 # bf16 autocast on CUDA, checkpoints every 2 minutes; bring OUT/model.pt back.
-#   scripts/train_gpu.sh [MINUTES] [GPUS] [OUT] [INIT]
+#   scripts/train_gpu.sh [MINUTES] [GPUS] [OUT] [INIT] [MODEL]
+# MODEL: a preset of stfm_core/config.py (default lite); lite_xfeat needs an INIT made by
+# `python -m stfm_core.training.xfeat_init` (XFeat's CNN is then trained end to end with the rest).
 # Resumable: run it again with the same OUT and it continues from OUT/last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,6 +12,7 @@ MINUTES=${1:-5}
 GPUS=${2:-1}
 OUT=${3:-runs/gpu/student}
 INIT=${4:-stfm_core/weights/student_lite.pt}
+MODEL=${5:-lite}
 PY=${PYTHON:-python3}
 export PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH}
 if ! "$PY" -c "import torch, cv2, numpy, tqdm" 2>/dev/null; then
@@ -24,7 +27,7 @@ WORKERS=$(( $(nproc) / GPUS - 1 ))
 # Ground-truth supervision only: the embedded teacher was trained at 320x240 on rooms (before the fp32
 # fix of the fine level) and has not seen streets, rotations or scale changes (see the model card).
 "$PY" -m torch.distributed.run --standalone --nproc_per_node "$GPUS" -m stfm_core.cli train student \
-  --unimodal --init "$INIT" --out "$OUT" --size 640 480 --data-mix v2 --batch-size 8 --workers "$WORKERS" \
+  --model "$MODEL" --unimodal --init "$INIT" --out "$OUT" --size 640 480 --data-mix v2 --batch-size 8 --workers "$WORKERS" \
   --lr 4e-4 --warmup 100 --steps 20000 --minutes "$MINUTES" --checkpoint-minutes 2 --val-every 1000 \
   --val-pairs 32 --resume "${TEX[@]}"
 ls -l "$OUT/model.pt"

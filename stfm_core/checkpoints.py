@@ -9,15 +9,16 @@ own checkpoints or from the defaults of the released models.
 from __future__ import annotations
 
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Callable, Mapping, Optional, Union
 
 import torch
 from torch import Tensor
 
 from .config import ModelConfig
-from .errors import CheckpointError
+from .errors import CheckpointError, StfmError
 
 FORMAT = "stfm-checkpoint-v1"
 _STRIP_PREFIXES = ("module.", "matcher.", "model.")
@@ -35,14 +36,34 @@ class LoadedCheckpoint:
 
 def save_model(path: Union[str, Path], state_dict: Mapping[str, Tensor], config: ModelConfig,
                meta: Optional[dict[str, Any]] = None) -> None:
-    """Write the project's own inference checkpoint (weights, config, provenance)."""
+    """Write the project's own inference checkpoint (weights, config, provenance), its folder made if
+    missing; atomically (a temporary file, then a rename), so a crash never leaves half a file."""
     payload = {"format": FORMAT, "config": config.to_dict(), "model": {k: v.detach().cpu() for k, v in
                                                                           state_dict.items()},
                "meta": dict(meta or {})}
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)
+
+
+Built = tuple[Mapping[str, Tensor], ModelConfig, dict[str, Any]]
+
+
+def write_from_command(path: Union[str, Path], build: Callable[[], Built], done: Callable[[dict[str, Any]], str]
+                       ) -> int:
+    """The end of a command that makes a checkpoint: `build()` gives weights, config and meta, they are
+    written to `path` and `done(meta)` printed; a user's mistake (a bad input checkpoint, an unwritable
+    path) is a message and exit code 2 instead of a traceback. Returns the exit code."""
+    try:
+        state, config, meta = build()
+        save_model(path, state, config, meta)
+    except (StfmError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(done(meta))
+    return 0
 
 
 def read_file(path: Union[str, Path]) -> Any:

@@ -75,6 +75,9 @@ def test_init_keeps_the_students_parts_and_the_checkpoint_reloads(tmp_path: Path
     inferred = checkpoints.infer_config(loaded.state_dict)
     assert inferred.backbone == "xfeat" and inferred.block_dims == (24, 32, 96)
     assert main(["--student", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
+    unwritable = student_path / "under_a_file.pt"  # its folder is a file
+    assert main(["--student", str(student_path), "--out", str(unwritable), "--images", "1", "--size", "160",
+                 "120"]) == 2
 
 
 def test_freeze_pretrained_trains_everything_but_xfeat(tmp_path: Path) -> None:

@@ -17,7 +17,6 @@ chosen on the held-out synthetic validation only (never on ../shared/data).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -90,15 +89,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("sources", nargs="+", type=_source, help="PATH=WEIGHT, the shared start first")
     parser.add_argument("--out", type=Path, required=True, help="the averaged model.pt to write")
     args = parser.parse_args(argv)
-    try:
-        state, config, meta = average(args.sources)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        checkpoints.save_model(args.out, state, config, meta)
-    except (CheckpointError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}: {', '.join(f'{s[0]} x {s[1]:g}' for s in args.sources)}")
-    return 0
+    return checkpoints.write_from_command(args.out, lambda: average(args.sources), lambda meta: (
+        f"wrote {args.out}: {', '.join(f'{s[0]} x {s[1]:g}' for s in args.sources)}"))
 
 
 if __name__ == "__main__":
