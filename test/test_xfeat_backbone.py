@@ -29,13 +29,12 @@ def test_the_bottom_up_is_xfeats_released_network() -> None:
     reference.load_state_dict(release)
     backbone = XFeatFPN((24, 32, 96)).eval()
     backbone.load_pretrained(release)
-    captured: dict[str, torch.Tensor] = {}
-    backbone.layer3_outconv.register_forward_hook(lambda m, i, o: captured.__setitem__("fused", i[0]) or None)
     image = torch.rand(2, 3, 120, 160)
     with torch.no_grad():
         feats, _, _ = reference(image)
         pyramid = backbone.bottom_up(image)
-    torch.testing.assert_close(captured["fused"], feats, rtol=0, atol=0)
+        fused = backbone.released_maps(image).coarse
+    torch.testing.assert_close(fused, feats, rtol=0, atol=0)
     assert pyramid.half.shape == (2, 8, 60, 80) and pyramid.quarter.shape == (2, 24, 30, 40)
     assert pyramid.coarse.shape == (2, 96, 15, 20)
     with pytest.raises(ValueError, match="not an XFeat state dict"):

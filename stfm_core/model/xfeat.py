@@ -79,6 +79,12 @@ class XFeatFPN(TopDownFPN):
 
     def bottom_up(self, x: Tensor) -> Pyramid:
         """(B, C, H, W) -> the Pyramid; this alone gives the coarse map."""
+        half, quarter, fused = self.released_maps(x)
+        return Pyramid(half, quarter, self.layer3_outconv(fused))
+
+    def released_maps(self, x: Tensor) -> Pyramid:
+        """XFeat's own maps: half (B, 8, H/2, W/2), quarter (B, 24, H/4, W/4) and, as `coarse`, its fused
+        1/8 map (B, 64, H/8, W/8) before `layer3_outconv`."""
         with torch.no_grad():  # XFeat does not backpropagate through its input normalisation either
             grey = self.norm(x.mean(dim=1, keepdim=True))
         half = self.block1[:3](grey)
@@ -90,4 +96,4 @@ class XFeatFPN(TopDownFPN):
         size = (x3.shape[-2], x3.shape[-1])
         fused = self.block_fusion(x3 + F.interpolate(x4, size, mode="bilinear")
                                   + F.interpolate(x5, size, mode="bilinear"))
-        return Pyramid(half, x2, self.layer3_outconv(fused))
+        return Pyramid(half, x2, fused)

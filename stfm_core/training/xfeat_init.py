@@ -26,7 +26,6 @@ from torch import Tensor
 from tqdm import tqdm
 
 from .. import checkpoints
-from ..config import preset
 from ..errors import StfmError
 from ..model import STFMNet
 from ..model.backbone import ResNetFPN
@@ -78,20 +77,13 @@ def build(student_path: str, texture_dir: Optional[str], images: int, size: tupl
         raise StfmError(f"{student_path}: an RGB student on the resnet_fpn backbone is needed")
     student = STFMNet(loaded.config).eval()
     checkpoints.load_into(student, loaded.state_dict, student_path)
-    config = preset("lite_xfeat").replace(block_dims=loaded.config.block_dims, initial_dim=loaded.config.initial_dim,
-                                          coarse_layers=loaded.config.coarse_layers,
-                                          coarse_nhead=loaded.config.coarse_nhead,
-                                          fine_layers=loaded.config.fine_layers, fine_nhead=loaded.config.fine_nhead,
-                                          temp_bug_fix=loaded.config.temp_bug_fix, match=loaded.config.match)
-    net = STFMNet(config).eval()
+    net = STFMNet(loaded.config.replace(backbone="xfeat")).eval()
     backbone = net.backbone
     assert isinstance(backbone, XFeatFPN) and isinstance(student.backbone, ResNetFPN)
     backbone.load_pretrained(xfeat_release_state())
     shared = {k: v for k, v in loaded.state_dict.items()
               if not k.startswith("backbone.") or k.startswith(SHARED_TOP_DOWN)}
-    missing = set(net.state_dict()) - set(shared)
-    own = {k: v for k, v in net.state_dict().items() if k in missing}
-    net.load_state_dict({**own, **shared}, strict=True)
+    assert not net.load_state_dict(shared, strict=False).unexpected_keys
 
     dataset = SeedDataset([size], texture_dir, mix="v1+v2", first_sample=FIRST_SAMPLE)
     pairs: dict[str, list[Tensor]] = {"coarse": [], "quarter": [], "half": []}
@@ -100,11 +92,11 @@ def build(student_path: str, texture_dir: Optional[str], images: int, size: tupl
         pair = dataset[k]
         rgb = torch.from_numpy(pair.image0 if k % 2 == 0 else pair.image1).permute(2, 0, 1)[None].float()
         x = normalise_images(rgb / 255.0, 3)
-        mine, theirs = student.backbone.bottom_up(x), _raw_pyramid(backbone, x)
+        mine, theirs = student.backbone.bottom_up(x), backbone.released_maps(x)
         for name, src, tgt, step in (
-                ("coarse", theirs[2], mine.coarse, 1),
-                ("quarter", theirs[1], student.backbone.layer2_outconv(mine.quarter), 2),
-                ("half", theirs[0], student.backbone.layer1_outconv(mine.half), 4)):
+                ("coarse", theirs.coarse, mine.coarse, 1),
+                ("quarter", theirs.quarter, student.backbone.layer2_outconv(mine.quarter), 2),
+                ("half", theirs.half, student.backbone.layer1_outconv(mine.half), 4)):
             # Every `step`-th pixel each way: neighbours at the finer levels add little but memory.
             pairs[name].append(_pixels(src[:, :, ::step, ::step]))
             targets[name].append(_pixels(tgt[:, :, ::step, ::step]))
@@ -117,17 +109,6 @@ def build(student_path: str, texture_dir: Optional[str], images: int, size: tupl
         conv.bias.copy_(bias)
         report[name] = round(explained, 3)
     return net, report
-
-
-def _raw_pyramid(backbone: XFeatFPN, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """XFeat's own half, quarter and fused 1/8 maps (before `layer3_outconv`)."""
-    captured: dict[str, Tensor] = {}
-    hook = backbone.layer3_outconv.register_forward_hook(lambda m, i, o: captured.__setitem__("fused", i[0]))
-    try:
-        pyramid = backbone.bottom_up(x)
-    finally:
-        hook.remove()
-    return pyramid.half, pyramid.quarter, captured["fused"]
 
 
 def main(argv: Optional[list[str]] = None) -> int:
