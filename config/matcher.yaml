@@ -17,7 +17,7 @@
     ransac_confidence: 0.99999  # [0.5..1]
     min_inliers: 15  # [5..100000]
     sync_slop: 0.02  # [0..1]
-    sync_queue_size: 30  # [1..1000]
+    sync_queue_size: 60  # [1..1000]
     camera_info_wait: 0.5  # [0..10]
     qos: reliable  # [reliable|sensor_data], read-only
     device: cpu  # [cpu|cuda]

@@ -43,6 +43,7 @@ class MonitorSnapshot:
     period_s: float
     input_rate_hz: dict[str, float]
     received_total: dict[str, int]
+    lost_total: dict[str, int]  # what DDS reported lost before it arrived (message_lost)
     processed_rate_hz: float
     processed_total: int
     latency_ms_p50: Optional[float]
@@ -76,6 +77,7 @@ class Monitor:
         self._period_start = self.clock()
         self._inputs = {name: 0 for name in self.streams}
         self._received_total = {name: 0 for name in self.streams}
+        self._lost_total = {name: 0 for name in self.streams}
         self._processed_total = 0
         self._pairs: list[PairStats] = []
         self._last: Optional[PairStats] = None
@@ -85,6 +87,10 @@ class Monitor:
         with self._lock:
             self._inputs[stream] += 1
             self._received_total[stream] += 1
+
+    def on_lost(self, stream: str, count: int) -> None:
+        with self._lock:
+            self._lost_total[stream] += count
 
     def on_processed(self, stats: PairStats) -> None:
         with self._lock:
@@ -105,6 +111,7 @@ class Monitor:
                 period_s=period,
                 input_rate_hz={name: count / period for name, count in self._inputs.items()},
                 received_total=dict(self._received_total),
+                lost_total=dict(self._lost_total),
                 processed_rate_hz=len(pairs) / period,
                 processed_total=self._processed_total,
                 latency_ms_p50=float(np.median(latency_ms)) if pairs else None,

@@ -129,9 +129,12 @@ class MatcherNodeBase(Node, Generic[InputsT, PipelineT]):
             self._hand_over(inputs)
 
     def _lost_events(self, role: str) -> SubscriptionEventCallbacks:
-        """DDS's count of messages lost on the way (a best-effort reader missing fragments): the
-        evidence of transport loss, as against the drops the latest-only slot makes on purpose."""
+        """DDS's count of messages lost on the way (a best-effort reader missing fragments, or a
+        reliable publisher whose history let go of a sample before its repair): the evidence of
+        transport loss, as against the drops the latest-only slot makes on purpose."""
         def on_lost(info: Any) -> None:
+            if role in self._assembler.streams:
+                self._monitor.on_lost(role, info.total_count_change)
             self._report(ProblemKind.INPUT_LOST, f"{role}: {info.total_count_change} message(s) lost in transport "
                          f"({info.total_count} in all; with qos:=sensor_data, large images are lost this way)",
                          count=info.total_count_change)

@@ -28,7 +28,7 @@ from stfm_core.settings import DEFAULTS, KINDS, SETTINGS, MatchSettings
 
 from .frames import DEFAULT_EXTRINSIC, OdomFrames, extrinsic_matrix
 from .pipeline import PipelineSettings
-from .qos import QOS_CHOICES
+from .qos import INPUT_DEPTH, QOS_CHOICES
 
 Value = Union[bool, int, float, str]
 MODES = ("student", "teacher", "frontend")
@@ -190,8 +190,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               int_range=(5, 100_000, 1)),
     ParamSpec("sync_slop", 0.02, "largest stamp difference (s) within a synchronised set",
               float_range=(0.0, 1.0)),
-    ParamSpec("sync_queue_size", 30, "messages kept per input while waiting for partners (30: 1 s at 30 Hz, "
-              "so that a reliable repair of one stream's image does not cost its pair)",
+    ParamSpec("sync_queue_size", INPUT_DEPTH, "messages kept per input while waiting for partners (60: 2 s at "
+              "30 Hz, as many as the reliable input history holds, so that a stream trailing the other by a "
+              "reliable repair keeps its pairs)",
               int_range=(1, 1000, 1)),
     ParamSpec("camera_info_wait", 0.5, "longest wait (s) of a synchronised set for the camera_info of its "
               "stamp; then (or when stamps never match) the latest camera_info is used, counted as "

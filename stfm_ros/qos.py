@@ -8,6 +8,13 @@ two processes (scripts/qos_flood.py --raw): best effort received 261 + 48, relia
 (230 KB, through shared memory) arrived complete either way. Reliable readers acknowledge from
 DDS's own thread, so the history depth only has to cover stalls of the executor thread (a busy
 CPU): INPUT_DEPTH images, about 2 s at 30 Hz.
+
+A repair delays only the stream it happens on (reliable delivery is in order), so that stream's
+images reach the synchroniser behind their partners. A reliable publisher can repair a sample only
+while it is still in its own history, and the reader holds INPUT_DEPTH; so ``sync_queue_size``
+defaults to INPUT_DEPTH too, and a partner waits as long as a repaired image can still come. With
+30 (1 s), 4 + 4 of 1800 + 1800 images in one of three 60 s runs of test/test_ros_qos.py under
+load lost their pair: the repair came between 1 s and the test publisher's 50 messages.
 """
 
 from __future__ import annotations

@@ -216,6 +216,7 @@ def test_diagnostics_message_carries_figures_and_level():
     monitor = Monitor(streams=("image0", "image1"), clock=lambda: now[0], model="student test", model_loaded=True)
     for _ in range(4):
         monitor.on_input("image0")
+    monitor.on_lost("image1", 2)
     monitor.on_processed(PairStats(latency_s=0.05, wait_s=0.01, decode_s=0.001, model_s=0.03, pose_s=0.004,
                                    publish_s=0.002, num_matches=120, num_inliers=80))
     now[0] = 102.0
@@ -223,6 +224,7 @@ def test_diagnostics_message_carries_figures_and_level():
     values = diagnostic_values(diagnostics_msg(snap, "n: matching", 5), "n: matching")
     assert values["input_rate_hz.image0"] == "2.00" and values["processed_rate_hz"] == "0.50"
     assert values["received_total.image0"] == "4" and values["received_total.image1"] == "0"
+    assert values["lost_total.image0"] == "0" and values["lost_total.image1"] == "2"
     assert values["latency_ms_max"] == "50.0" and values["model_ms_mean"] == "30.00"
     assert values["wait_ms_mean"] == "10.00" and values["publish_ms_mean"] == "2.00"
     assert values["dropped_total"] == "3" and values["unmatched_total.image0"] == "1"

@@ -4,8 +4,11 @@ A 640x480 rgb8 image is 900 KB: more than the 512 KB shared-memory segment of Fa
 profile, so it goes over UDP in ~15 fragments, and a best-effort reader that misses one fragment
 loses the image (`scripts/qos_flood.py --raw --qos sensor_data`: 261 + 48 of 2 x 300 received at
 30 Hz; DDS's message_lost count, problem.input_lost on /diagnostics, says so). The default
-(reliable) must receive every one; the latest-only worker still drops, on purpose, what it has no
-time for, and says so as dropped_total. The node matches with SIFT (`weights:=sift`): the point is
+(reliable) receives every one, or, where the CPU is so busy that the publisher's history (keep
+last 50 here) lets go of an image before its repair, DDS reports it lost and the node counts it
+(lost_total.<stream>): nothing goes missing unaccounted, and that stays under 1 % (best effort
+loses about half). The latest-only worker still drops, on purpose, what it has no time for, and
+says so as dropped_total. The node matches with SIFT (`weights:=sift`): the point is
 transport, not matching. QOS_SECONDS shortens the run for a quick look.
 """
 
@@ -46,7 +49,7 @@ def node(spawn, rclpy_context) -> Iterator[Publisher]:
         yield peer
 
 
-def test_stereo_640x480_at_30_hz_for_60_s_loses_no_image(node):
+def test_stereo_640x480_at_30_hz_for_60_s_accounts_for_every_image(node):
     peer = node
     rng = np.random.default_rng(0)
     texture = rng.integers(0, 255, (HEIGHT, WIDTH + 16, 3), dtype=np.uint8)
@@ -64,21 +67,27 @@ def test_stereo_640x480_at_30_hz_for_60_s_loses_no_image(node):
     elapsed = time.monotonic() - start
     assert elapsed < SECONDS * 1.1, f"the publisher fell behind: {elapsed:.1f} s for {SECONDS:.0f} s of images"
 
-    def all_received() -> bool:
-        return peer.count("received_total.image0") == sent and peer.count("received_total.image1") == sent
+    def all_accounted() -> bool:
+        return all(peer.count(f"received_total.image{i}") + peer.count(f"lost_total.image{i}") == sent
+                   for i in (0, 1))
 
     try:
-        peer.wait(all_received, f"{sent} images received on each stream", TIMEOUT)
+        peer.wait(all_accounted, f"{sent} images received or reported lost on each stream", TIMEOUT)
     finally:
         d = peer.diagnostics or {}
         print(f"sent {sent} x 2 in {elapsed:.1f} s; received {d.get('received_total.image0')} + "
-              f"{d.get('received_total.image1')}, processed {d.get('processed_total')}, dropped while busy "
-              f"{d.get('dropped_total')}, lost in transport {d.get(f'problem.{ProblemKind.INPUT_LOST.value}')} "
-              f"({d.get('last_error')})")
+              f"{d.get('received_total.image1')}, lost {d.get('lost_total.image0')} + {d.get('lost_total.image1')}, "
+              f"processed {d.get('processed_total')}, dropped while busy {d.get('dropped_total')}, unmatched "
+              f"{d.get('unmatched_total.image0')} + {d.get('unmatched_total.image1')}, all lost in transport "
+              f"(camera_info too) {d.get(f'problem.{ProblemKind.INPUT_LOST.value}')} ({d.get('last_error')})")
     diagnostics = peer.fresh_diagnostics(TIMEOUT)
-    # Every image made its pair (a reliable repair of one stream's image is within sync_queue_size).
-    # problem.input_lost may count a camera_info whose repair came after the publisher's history
-    # let go of it: harmless, the pair takes the next one (pairing.py).
-    assert diagnostics["unmatched_total.image0"] == diagnostics["unmatched_total.image1"] == "0"
+    lost = [int(diagnostics[f"lost_total.image{i}"]) for i in (0, 1)]
+    assert max(lost) <= sent // 100, f"reliable lost {lost[0]} + {lost[1]} of {sent} + {sent}"
+    # Every image that arrived made its pair, except the partners of lost ones: a reliable repair
+    # of one stream's image comes while the publisher (keep last 50) still holds it, within the
+    # default sync_queue_size (60, stfm_ros/qos.py). A lost camera_info is harmless: the pair
+    # takes the next one (pairing.py).
+    assert int(diagnostics["unmatched_total.image0"]) <= lost[1]
+    assert int(diagnostics["unmatched_total.image1"]) <= lost[0]
     processed, dropped = int(diagnostics["processed_total"]), int(diagnostics["dropped_total"])
     assert processed > 0 and processed + dropped <= sent  # the rest: dropped on purpose, and counted

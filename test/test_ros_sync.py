@@ -98,6 +98,25 @@ def test_latest_slot_hands_over_between_threads_and_closes():
     assert slot.take() is None
 
 
+@pytest.mark.parametrize("queue_size, unmatched_each", [(None, 0), (30, 20)])
+def test_a_stream_trailing_by_a_reliable_repair_keeps_its_pairs(queue_size, unmatched_each):
+    """Stream 0 stalls for 50 messages (a repair within a keep-last-50 publisher's history, as
+    test_ros_qos.py's), then delivers its backlog in order: the node's default sync_queue_size
+    (None here) keeps every pair; 30 lost 20 + 20."""
+    from stfm_ros.parameters import SPECS
+    size = int(SPECS["sync_queue_size"].default) if queue_size is None else queue_size
+    sync, unmatched = make_sync(queue_size=size)
+    stamps = [n * 33 * MS for n in range(80)]
+    emitted = [sync.add(1, t, f"b{n}") for n, t in enumerate(stamps[:50])]
+    for n, t in enumerate(stamps):
+        emitted.append(sync.add(0, t, f"a{n}"))
+        if n >= 50:
+            emitted.append(sync.add(1, t, f"b{n}"))
+    pairs = [e for e in emitted if e is not None]
+    assert sync.stats.unmatched == [unmatched_each, unmatched_each]
+    assert len(pairs) == 80 - unmatched_each and all(a[1:] == b[1:] for a, b in pairs)
+
+
 @pytest.mark.parametrize("num_streams", [0, -1])
 def test_rejects_no_streams(num_streams):
     with pytest.raises(ValueError):
