@@ -3,8 +3,9 @@
 # no package registry needed): fine-tune the student at 640x480 on data mix v2 for a fixed wall time,
 # bf16 autocast on CUDA, checkpoints every 2 minutes; bring OUT/model.pt back.
 #   scripts/train_gpu.sh [MINUTES] [GPUS] [OUT] [INIT] [MODEL]
-# MODEL: a preset of stfm_core/config.py (default lite); lite_xfeat needs an INIT made by
-# `python -m stfm_core.training.xfeat_init` (XFeat's CNN is then trained end to end with the rest).
+# MODEL: a preset of stfm_core/config.py, the one INIT was trained as: lite_xfeat (the default, the
+# embedded student's; XFeat's CNN is trained end to end with the rest) or lite (a student with its own
+# backbone; `python -m stfm_core.training.xfeat_init` turns one into a lite_xfeat INIT).
 # Resumable: run it again with the same OUT and it continues from OUT/last.ckpt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,7 +13,7 @@ MINUTES=${1:-5}
 GPUS=${2:-1}
 OUT=${3:-runs/gpu/student}
 INIT=${4:-stfm_core/weights/student_lite.pt}
-MODEL=${5:-lite}
+MODEL=${5:-lite_xfeat}
 PY=${PYTHON:-python3}
 export PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH}
 if ! "$PY" -c "import torch, cv2, numpy, tqdm" 2>/dev/null; then

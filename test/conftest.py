@@ -121,9 +121,10 @@ class PoseBounds:
 
 @pytest.fixture(scope="session")
 def stated_pose_error() -> PoseBounds:
-    # rendered_pair rotates 29.8 deg, so the identity would be 29.8 deg off. The embedded lite student
-    # (24/32/96, 3300 CPU training steps, see stfm_core/weights/MODEL_CARD.md) measures 0.45 deg / 5.0 deg
-    # on it through the pipeline (the 3000-step student before it: 1.2 / 10.0); the bounds leave margin
+    # rendered_pair rotates 29.8 deg, so the identity would be 29.8 deg off. The embedded lite_xfeat
+    # student (5400 CPU training steps, see stfm_core/weights/MODEL_CARD.md) measures 1.5 deg / 12.7 deg
+    # on it through the pipeline (the stage-5 student before it: 0.45 / 5.0; the 3000-step one: 1.2 /
+    # 10.0): one pair, so these move by degrees between weights of equal validation; the bounds leave margin
     # for thread-count and BLAS differences, and still fail random matches. (Across the first six
     # held-out pairs the previous student's rotation error was 0.3-8.8 deg.)
     return PoseBounds(rotation_deg=5.0, translation_direction_deg=20.0)

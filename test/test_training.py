@@ -296,6 +296,31 @@ def test_first_sample_flag_reaches_the_config_and_refuses_indices_outside_the_se
         assert refused.value.code == 2 and "--first-sample" in capsys.readouterr().err
 
 
+def test_model_preset_follows_the_init_checkpoint_and_a_mismatch_is_exit_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Without --model a fine-tune builds the architecture of its --init (the embedded student is
+    lite_xfeat); an explicit --model that does not fit, or a missing file, is a message and exit 2."""
+    from stfm_core import checkpoints
+    from stfm_core.config import LITE
+    from stfm_core.model import STFMNet
+    from stfm_core.training.cli import build_parser, config_from_args, main
+    from stfm_core.training.promote import EMBEDDED_STUDENT
+    lite = tmp_path / "lite.pt"
+    checkpoints.save_model(lite, STFMNet(LITE).state_dict(), LITE, {"role": "student"})
+    parser = build_parser()
+    embedded = str(EMBEDDED_STUDENT)
+    assert config_from_args(parser.parse_args(["student", "--out", "x"])).model == "lite"
+    assert config_from_args(parser.parse_args(["student", "--out", "x", "--init", str(lite)])).model == "lite"
+    assert config_from_args(parser.parse_args(["student", "--out", "x", "--init", embedded])).model == "lite_xfeat"
+    assert config_from_args(parser.parse_args(["student", "--out", "x", "--model", "slim"])).model == "slim"
+    out = str(tmp_path / "run")
+    assert main(["student", "--unimodal", "--out", out, "--model", "lite_xfeat", "--init", str(lite)]) == 2
+    assert "does not fit the model" in capsys.readouterr().err
+    assert main(["student", "--unimodal", "--out", out, "--init", str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
 DDP_SCRIPT = textwrap.dedent("""
     import sys, torch
     torch.set_num_threads(1)

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from typing import Optional
 
-from ..config import PRESETS
+from .. import checkpoints
+from ..config import PRESETS, ModelConfig
 from ..data.mixture import MIXES
+from ..errors import InputError, StfmError
+from ..settings import MatchSettings
 from .trainer import TRAIN_SEED_SPACE, TrainConfig, Trainer, init_distributed
 
 
@@ -47,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
     p.add_argument("--freeze-pretrained", action="store_true",
                    help="lite_xfeat: keep XFeat's pretrained CNN as released (no gradient, BatchNorm in eval mode)")
-    p.add_argument("--model", default="lite", choices=sorted(PRESETS),
-                   help="architecture preset; lite_xfeat: lite on XFeat's CNN (init: python -m "
+    p.add_argument("--model", choices=sorted(PRESETS),
+                   help="architecture preset (default: the one --init was built as, else lite); lite_xfeat: "
+                   "lite on XFeat's CNN (the embedded student's; from a lite student: python -m "
                    "stfm_core.training.xfeat_init)")
     p.add_argument("--steps", type=int, default=100_000, help="total optimiser steps (also the schedule length)")
     p.add_argument("--minutes", type=float, help="stop after this wall time (checkpoint written)")
@@ -77,8 +82,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _architecture(config: ModelConfig, in_channels: int) -> ModelConfig:
+    return dataclasses.replace(config, in_channels=in_channels, match=MatchSettings())
+
+
+def model_preset(name: Optional[str], init: Optional[str]) -> str:
+    """``--model``, else the preset whose architecture the ``--init`` checkpoint has, else lite."""
+    if name is not None:
+        return name
+    if init is None:
+        return "lite"
+    config = checkpoints.load_checkpoint(init).config
+    for candidate, preset_config in PRESETS.items():
+        if _architecture(preset_config, config.in_channels) == _architecture(config, config.in_channels):
+            return candidate
+    raise InputError(f"{init} was built as none of the presets {sorted(PRESETS)}; pass --model")
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(role=args.role, model=args.model, out_dir=args.out, teacher_checkpoint=args.teacher,
+    model = model_preset(args.model, args.init)
+    return TrainConfig(role=args.role, model=model, out_dir=args.out, teacher_checkpoint=args.teacher,
                        init_checkpoint=args.init, freeze_batchnorm=args.freeze_bn,
                        freeze_pretrained=args.freeze_pretrained,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
@@ -94,8 +117,12 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     device = init_distributed()
-    cfg = config_from_args(args)
-    trainer = Trainer(cfg, device)
+    try:  # a checkpoint that is missing, corrupt or of another architecture: a message, not a traceback
+        cfg = config_from_args(args)
+        trainer = Trainer(cfg, device)
+    except StfmError as exc:
+        print(f"stfm train: error: {exc}", file=sys.stderr)
+        return 2
     if args.resume and trainer.resume():
         print(f"resumed {cfg.out_dir} at step {trainer.step}")
     model = trainer.run()
