@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 from .errors import InputError
 from .settings import SETTINGS, MatchSettings
@@ -137,6 +137,14 @@ LITE = ModelConfig(initial_dim=24, block_dims=(24, 32, 96), coarse_layers=2, coa
 LITE_XFEAT = dataclasses.replace(LITE, backbone="xfeat")
 
 PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE, "lite_xfeat": LITE_XFEAT}
+
+
+def preset_name(config: ModelConfig) -> Optional[str]:
+    """The preset ``config`` was built as (any input channels and matching settings), or None."""
+    for name, candidate in PRESETS.items():
+        if dataclasses.replace(config, in_channels=candidate.in_channels, match=candidate.match) == candidate:
+            return name
+    return None
 
 
 def preset(name: str) -> ModelConfig:

@@ -313,6 +313,9 @@ def test_model_preset_follows_the_init_checkpoint_and_a_mismatch_is_exit_2(
     assert config_from_args(parser.parse_args(["student", "--out", "x", "--init", str(lite)])).model == "lite"
     assert config_from_args(parser.parse_args(["student", "--out", "x", "--init", embedded])).model == "lite_xfeat"
     assert config_from_args(parser.parse_args(["student", "--out", "x", "--model", "slim"])).model == "slim"
+    from stfm_core.config import preset_name
+    assert preset_name(LITE.replace(in_channels=4)) == "lite"  # a teacher at the lite widths
+    assert preset_name(LITE.replace(block_dims=(24, 32, 64))) is None
     out = str(tmp_path / "run")
     assert main(["student", "--unimodal", "--out", out, "--model", "lite_xfeat", "--init", str(lite)]) == 2
     assert "does not fit the model" in capsys.readouterr().err

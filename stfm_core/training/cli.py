@@ -8,10 +8,9 @@ import sys
 from typing import Optional
 
 from .. import checkpoints
-from ..config import PRESETS, ModelConfig
+from ..config import PRESETS, preset_name
 from ..data.mixture import MIXES
 from ..errors import InputError, StfmError
-from ..settings import MatchSettings
 from .trainer import TRAIN_SEED_SPACE, TrainConfig, Trainer, init_distributed
 
 
@@ -82,21 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _architecture(config: ModelConfig, in_channels: int) -> ModelConfig:
-    return dataclasses.replace(config, in_channels=in_channels, match=MatchSettings())
-
-
 def model_preset(name: Optional[str], init: Optional[str]) -> str:
     """``--model``, else the preset whose architecture the ``--init`` checkpoint has, else lite."""
     if name is not None:
         return name
     if init is None:
         return "lite"
-    config = checkpoints.load_checkpoint(init).config
-    for candidate, preset_config in PRESETS.items():
-        if _architecture(preset_config, config.in_channels) == _architecture(config, config.in_channels):
-            return candidate
-    raise InputError(f"{init} was built as none of the presets {sorted(PRESETS)}; pass --model")
+    name = preset_name(checkpoints.load_checkpoint(init).config)
+    if name is None:
+        raise InputError(f"{init} was built as none of the presets {sorted(PRESETS)}; pass --model")
+    return name
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
