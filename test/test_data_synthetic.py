@@ -302,6 +302,31 @@ def test_sequence_is_deterministic_and_noisy_by_default() -> None:
     assert not np.array_equal(a[0].left, a[1].left)
 
 
+def test_drives_move_forward_smoothly_with_exact_depth() -> None:
+    """render_drive (the promotion suite's street and corridor clips): constant forward speed at 10 Hz,
+    the heading weaving a little, and depth that reprojects each frame onto the next."""
+    from stfm_core.data.sequence import render_drive
+    from stfm_core.data.street import CORRIDOR, STREET
+    for preset, (slowest, fastest) in ((STREET, (0.6, 1.4)), (CORRIDOR, (0.1, 0.3))):
+        frames = render_drive(2, 5, size=(160, 64), preset=preset, photometric=False)
+        assert [f.stamp_s for f in frames] == pytest.approx([i / 10.0 for i in range(5)])
+        steps = []
+        for a, b in zip(frames[:-1], frames[1:]):
+            T_0to1 = se3_inverse(b.T_world_camera) @ a.T_world_camera
+            t = T_0to1[:3, 3]
+            assert t[2] < 0 and abs(t[2]) > 5 * np.hypot(t[0], t[1]), "the camera moves along its optical axis"
+            assert rotation_angle_deg(T_0to1[:3, :3]) < 2.0
+            steps.append(np.linalg.norm(t))
+            warp = reproject(a.depth, b.depth, a.K, b.K, T_0to1, a.image, b.image)
+            visible = ~warp.occluded
+            assert visible.mean() > 0.5 and warp.see_through.mean() < 0.01, preset.name
+            assert np.median(np.abs(warp.rel_error[visible])) < 1e-4
+        assert slowest <= min(steps) and max(steps) <= fastest and np.ptp(steps) < 0.01 * fastest
+        assert frames[0].image.shape == (64, 160, 3) and frames[0].depth.dtype == np.float32
+    again = render_drive(2, 2, size=(96, 48))
+    np.testing.assert_array_equal(again[1].image, render_drive(2, 2, size=(96, 48))[1].image)
+
+
 # ---------------------------------------------------------------------------------------------
 # Families of the native-resolution mix (data/mixture.py): exact ground truth for each
 

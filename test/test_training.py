@@ -173,8 +173,9 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
 
 
 def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path: Path) -> None:
-    """`--suite`: every family at 640x480 plus streets and corridors at 640x192, and the rule's verdict for
-    each candidate against the first checkpoint (nowhere more than 3 points behind at AUC@10)."""
+    """`--suite`: every pair family at 640x480 plus streets and corridors at 640x192, the clips through the
+    front end, and the rule's verdict for each candidate against the first checkpoint (nowhere more than 3
+    points behind at AUC@10)."""
     from stfm_core.training.validate import promotion_verdicts
     from stfm_core.training.validation import PROMOTION_SUITE
     verdicts = promotion_verdicts({"base": [50.0, 60.0], "close": [47.5, 70.0], "worse": [46.0, 90.0]},
@@ -185,8 +186,8 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     Trainer(TrainConfig(out_dir=str(tmp_path / "run"), max_steps=1, role="student", use_mqd=False,
                         use_attentive=False, **SMALL)).run()
     model = tmp_path / "run" / "model.pt"
-    command = [sys.executable, "-m", "stfm_core.training.validate", "--suite", "--pairs", "1", "--checkpoint",
-               f"a={model}", "--checkpoint", f"b={model}"]
+    command = [sys.executable, "-m", "stfm_core.training.validate", "--suite", "--pairs", "1", "--clips", "1",
+               "--clip-frames", "3", "--checkpoint", f"a={model}", "--checkpoint", f"b={model}"]
     no_photos = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert no_photos.returncode == 2 and "--texture-dir" in no_photos.stderr and "Traceback" not in no_photos.stderr
     photos = tmp_path / "photos"
@@ -198,8 +199,12 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     out = subprocess.run([*command, "--texture-dir", str(photos)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith("| a |") or line.startswith("| b |")]
-    assert len(rows) == 2 * len(PROMOTION_SUITE) == 14
+    assert len(rows) == 2 * len(PROMOTION_SUITE) == 20
     assert "| a | street | 640x192 | 1 |" in out.stdout
+    for clip in ("room_clip | 640x480", "street_drive | 640x192", "corridor_walk | 640x192"):
+        row = next(line for line in rows if f"| a | {clip} | 1 |" in line)
+        auc5, auc10, auc20, valid, matches = (float(x) for x in row.strip("| ").split("|")[4:])
+        assert 0 <= auc5 <= auc10 <= auc20 <= 100 and 0 <= valid <= 100 and matches >= 0, row
     assert "b: met (worst" in out.stdout and "+0.0)" in out.stdout  # the same weights: level everywhere
     twice = subprocess.run([sys.executable, "-m", "stfm_core.training.validate", "--suite", "--texture-dir",
                             str(photos), "--checkpoint", f"a={model}", "--checkpoint", f"a={model}"],
@@ -356,3 +361,30 @@ def test_ddp_two_processes_match_one_process(tmp_path: Path) -> None:
     for k in r0:
         assert torch.equal(r0[k], r1[k]), f"ranks differ at {k}"
         torch.testing.assert_close(r0[k], one[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_clip_motions_are_scored_from_the_first_frame_so_a_bad_frame_spoils_the_rest() -> None:
+    from stfm_core.geometry import se3_inverse
+    from stfm_core.training.sequence_validation import motion_errors_since_start
+
+    def pose(x: float, yaw_deg: float = 0.0) -> np.ndarray:
+        T = np.eye(4)
+        c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+        T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+        T[:3, 3] = [0.0, 0.0, x]
+        return T
+
+    gt = np.stack([pose(0.5 * i) for i in range(5)])
+    assert np.array(motion_errors_since_start(gt, gt)) == pytest.approx(np.zeros((4, 2)), abs=1e-6)
+    # a 10-degree turn at frame 2 that the trajectory integrates: frames 2, 3 and 4 all inherit it
+    bad = gt.copy()
+    kink = se3_inverse(gt[1]) @ pose(1.0, 10.0)
+    for i in range(2, 5):
+        bad[i] = gt[1] @ kink @ se3_inverse(gt[2]) @ gt[i]
+    errors = np.array(motion_errors_since_start(bad, gt))
+    assert errors[0] == pytest.approx([0.0, 0.0], abs=1e-6)
+    assert errors[1:, 0] == pytest.approx([10.0] * 3, abs=1e-6)
+    # no translation (a LOW_PARALLAX or LOST frame at the origin) is a failure, not a zero error
+    still = gt.copy()
+    still[3] = gt[0]
+    assert motion_errors_since_start(still, gt)[2][1] == np.inf

@@ -1,7 +1,10 @@
-"""Short synthetic stereo RGB-D sequences: one static scene, a camera moving smoothly through it.
+"""Short synthetic sequences: one static scene, a camera moving smoothly through it.
 
-Made for replaying through the matcher (the bag-replay task writes them into a rosbag). Uses the
-pair generator's scenes, cameras and sensor models (``synthetic*.py``); only the trajectory is new.
+`render_sequence`: a stereo RGB-D rig circling in a room, for replaying through the matcher (the
+bag-replay task writes it into a rosbag). `render_drive`: one camera driving down a street (or
+walking a corridor), KITTI-like, for the sequence check of the promotion suite. Both use the pair
+generators' scenes, cameras and sensor models (``synthetic*.py``, ``street.py``); only the
+trajectories are new.
 """
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from stfm_core.data.street import STREET, StreetConfig, StreetScenes, sample_street
 from stfm_core.data.synthetic import (
     SyntheticScenes,
     look_at,
@@ -129,4 +133,56 @@ def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240)
             stamp_s=i / fps, left=left.image, right=right.image, left_depth=left.depth, right_depth=right.depth,
             K=K.copy(), T_world_left=T_world_left, T_left_right=T_left_right.copy(),
         ))
+    return frames
+
+
+@dataclass(frozen=True)
+class MonoFrame:
+    """One time step of a single camera: image (H, W, 3) uint8 RGB; depth (H, W) float32 metres
+    (0 = invalid); K (3, 3) float64; T_world_camera (4, 4) camera-to-world pose."""
+
+    stamp_s: float
+    image: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    T_world_camera: np.ndarray
+
+
+# metres per frame at 10 Hz: a car at 20-50 km/h (KITTI's 10 Hz clips move about 1 m a frame) and a walker
+_DRIVE_STEP_M = {"street": (0.6, 1.4), "corridor": (0.1, 0.3)}
+
+
+def render_drive(seed: int, n_frames: int, size: tuple[int, int] = (640, 192), texture_dir: Optional[Path] = None,
+                 preset: StreetConfig = STREET, fps: float = 10.0, photometric: bool = True) -> list[MonoFrame]:
+    """``n_frames`` frames at ``fps`` of one camera moving forward along a street (or a corridor),
+    deterministic by seed: constant speed (`_DRIVE_STEP_M`), the heading weaving by up to 6 degrees
+    about the street's axis, steady camera height, pitch and roll; one exposure setting for the clip,
+    sensor noise per frame (``photometric=False``: neither, for exact tests)."""
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    generator = StreetScenes(texture_dir, size, preset, photometric)
+    rng = np.random.default_rng(seed)
+    scene = sample_street(rng, generator.atlas, preset)
+    width, height = generator.size
+    focal = (width / 2) / math.tan(np.deg2rad(rng.uniform(*preset.hfov_deg)) / 2)
+    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
+    length, street_width = scene.room_size[:2]
+    lane = min(1.0, street_width / 2 - 0.4)
+    step = float(rng.uniform(*_DRIVE_STEP_M[preset.name]))
+    x = float(rng.uniform(2.0, max(2.0, length - n_frames * step - 0.25 * length)))
+    y = float(street_width / 2 + rng.uniform(-lane / 2, lane / 2))
+    eye_height = float(rng.uniform(*preset.camera_height_m))
+    pitch, roll = np.deg2rad(rng.normal(-1.0, 2.0)), float(np.deg2rad(rng.normal(0.0, 1.0)))
+    weave, period, phase = np.deg2rad(rng.uniform(0.0, 6.0)), rng.uniform(20.0, 60.0), rng.uniform(0, 2 * math.pi)
+    exposure = sample_exposure(rng, generator.camera_model)
+    frames = []
+    for i in range(n_frames):
+        yaw = weave * math.sin(2 * math.pi * i / period + phase)
+        eye = np.array([x, y, eye_height])
+        forward = np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), math.sin(pitch)])
+        T_world_camera = look_at(eye, eye + forward, roll)
+        image, depth = generator.capture(scene, PinholeView(K, T_world_camera, generator.size), exposure, rng)
+        frames.append(MonoFrame(stamp_s=i / fps, image=image, depth=depth, K=K.copy(), T_world_camera=T_world_camera))
+        x += step * math.cos(yaw)
+        y = float(np.clip(y + step * math.sin(yaw), street_width / 2 - lane, street_width / 2 + lane))
     return frames

@@ -24,7 +24,7 @@ import numpy as np
 
 from stfm_core.data.sample import RGBDPair
 from stfm_core.data.synthetic import look_at
-from stfm_core.data.synthetic_render import capture_image, cast_rays, sample_exposure, shade
+from stfm_core.data.synthetic_render import Exposure, capture_image, cast_rays, sample_exposure, shade
 from stfm_core.data.synthetic_scene import (
     Box,
     Lights,
@@ -235,23 +235,28 @@ class StreetScenes:
     def pair_geometry(self, seed: int) -> StreetGeometry:
         return sample_street_geometry(np.random.default_rng(seed), self.atlas, self.size, self.preset)
 
+    def capture(self, scene: Scene, view: PinholeView, exposure: Exposure,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """One view: (H, W, 3) uint8 image and (H, W) float32 z-depth (0 on the sky and beyond the range)."""
+        hits = cast_rays(scene, view)
+        rendered = shade(scene, self.atlas, view, hits, exposure.light_scale)
+        colour, depth = rendered.colour, rendered.depth.copy()
+        if self.preset.sky:
+            sky = hits.face == SKY_FACE
+            colour = np.where(sky[None], _sky(view, rng), colour)
+            depth[sky] = 0.0
+        depth[depth > self.preset.max_depth_m] = 0.0
+        return capture_image(colour, exposure, rng), np.ascontiguousarray(depth, dtype=np.float32)
+
     def render_pair(self, seed: int) -> RGBDPair:
         rng = np.random.default_rng(seed)
         geometry = sample_street_geometry(rng, self.atlas, self.size, self.preset)
         images, depths = [], []
         for T in (geometry.T_world_cam0, geometry.T_world_cam1):
-            view = PinholeView(geometry.K, T, self.size)
             exposure = sample_exposure(rng, self.camera_model)
-            hits = cast_rays(geometry.scene, view)
-            rendered = shade(geometry.scene, self.atlas, view, hits, exposure.light_scale)
-            colour, depth = rendered.colour, rendered.depth.copy()
-            if self.preset.sky:
-                sky = hits.face == SKY_FACE
-                colour = np.where(sky[None], _sky(view, rng), colour)
-                depth[sky] = 0.0
-            depth[depth > self.preset.max_depth_m] = 0.0
-            images.append(capture_image(colour, exposure, rng))
-            depths.append(np.ascontiguousarray(depth, dtype=np.float32))
+            image, depth = self.capture(geometry.scene, PinholeView(geometry.K, T, self.size), exposure, rng)
+            images.append(image)
+            depths.append(depth)
         T_0to1 = se3_inverse(geometry.T_world_cam1) @ geometry.T_world_cam0
         return RGBDPair(images[0], images[1], depths[0], depths[1], geometry.K.copy(), geometry.K.copy(), T_0to1,
                         name=f"{self.preset.name}_{seed}")

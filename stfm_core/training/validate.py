@@ -1,7 +1,7 @@
 """Compare checkpoints on the held-out synthetic families: ``python -m stfm_core.training.validate``.
 
-A module of its own (the functions are in `validation.py`) so that ``python -m`` runs it without the
-package having imported it first.
+A module of its own (the functions are in `validation.py` and `sequence_validation.py`) so that
+``python -m`` runs it without the package having imported it first.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from .. import checkpoints
 from ..data.textures import photo_paths
 from ..errors import StfmError
 from ..model import STFMNet
+from .sequence_validation import SEQUENCE_FAMILIES, SEQUENCE_FRAMES, validate_sequences
 from .validation import PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
 
 
@@ -30,17 +31,22 @@ def main(argv: Optional[list[str]] = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", action="append", required=True, metavar="NAME=PATH")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
-    parser.add_argument("--pairs", type=int, default=24, help="held-out seeds per family")
-    parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES,
-                        help="families to run (default: all)")
+    parser.add_argument("--pairs", type=int, default=24, help="held-out seeds per pair family")
+    parser.add_argument("--clips", type=int, default=12, help="held-out clips per sequence family")
+    parser.add_argument("--clip-frames", type=int, default=SEQUENCE_FRAMES,
+                        help="frames per clip (each through the front end)")
+    parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES + SEQUENCE_FAMILIES,
+                        help="families to run (default: every pair family)")
     parser.add_argument("--texture-dir")
     parser.add_argument("--match-threshold", type=float,
                         help="theta_c for every checkpoint (default: each one's own setting)")
     parser.add_argument("--suite", action="store_true",
-                        help="the promotion suite (every family at 640x480, streets and corridors also at 640x192) "
-                             "instead of --family / --size; the first checkpoint is the baseline the others are "
-                             "judged against by the promotion rule")
+                        help="the promotion suite (every pair family at 640x480, streets and corridors also at "
+                             "640x192, then the clips through the front end) instead of --family / --size; the first "
+                             "checkpoint is the baseline the others are judged against by the promotion rule")
     args = parser.parse_args(argv)
+    if args.clips < 1 or args.clip_frames < 2 or args.pairs < 1:
+        parser.error("--pairs and --clips must be at least 1, --clip-frames at least 2")
     if args.suite and args.family:
         parser.error("--suite runs its own families; leave out --family")
     runs = (list(PROMOTION_SUITE) if args.suite
@@ -65,17 +71,26 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         networks.append((name, net))
-    print("| checkpoint | family | size | pairs | AUC@5 | AUC@10 | AUC@20 | precision | matches |")
+    # pair families: precision is the share of matches within 5e-4 epipolar distance; clips: the share of
+    # VALID frames (AUC there is of the motions since the first frame of the front end's trajectory)
+    print("| checkpoint | family | size | pairs / clips | AUC@5 | AUC@10 | AUC@20 | precision / valid % | matches |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     auc10: dict[str, list[float]] = {}
     for name, net in networks:
         for family, width, height in runs:
-            r = validate(net, args.pairs, width, height, args.texture_dir, torch.device("cpu"), family,
-                         progress=f"{name} {family} {width}x{height}")
+            label = f"{name} {family} {width}x{height}"
+            if family in SEQUENCE_FAMILIES:
+                count = args.clips
+                r = validate_sequences(net, count, width, height, args.texture_dir, family, progress=label,
+                                       frames_per_clip=args.clip_frames)
+                share = r["val_valid"]
+            else:
+                count = args.pairs
+                r = validate(net, count, width, height, args.texture_dir, torch.device("cpu"), family, progress=label)
+                share = r["val_precision"]
             auc10.setdefault(name, []).append(r["val_auc10"])
-            print(f"| {name} | {family} | {width}x{height} | {args.pairs} | {r['val_auc5']:.1f} | "
-                  f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {r['val_precision']:.1f} | "
-                  f"{r['val_matches']:.0f} |", flush=True)
+            print(f"| {name} | {family} | {width}x{height} | {count} | {r['val_auc5']:.1f} | "
+                  f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {share:.1f} | {r['val_matches']:.0f} |", flush=True)
     if args.suite and len(networks) > 1:
         print(promotion_verdicts(auc10, [f"{family} {w}x{h}" for family, w, h in runs]))
     return 0
