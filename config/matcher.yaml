@@ -10,7 +10,8 @@
     window_size: 5  # [3..9, step 2]
     border_rm: 2  # [0..16]
     max_matches: 0  # [0..1000000], 0 = all
-    resize_long_side: 640  # [0..2048], 0 = always the image's own size
+    resize_long_side: 0  # [0..2048], 0 = no long-side cap
+    max_pixels: 307200  # [0..4194304], 0 = no pixel cap
     precision: fp32  # [fp32|bf16]
     threads: 0  # [0..256], read-only
     ransac_threshold_px: 1.0  # [0.05..50]

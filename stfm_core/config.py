@@ -114,11 +114,14 @@ class ModelConfig:
         """The inverse of to_dict; unknown keys are ignored. Configs stored before MatchSettings existed
         hold the settings as top-level keys: those are read, except `resize_long_side`, which was the
         speed default of the time (320 for lite) rather than a property of the weights, so that such a
-        checkpoint matches at today's default resolution."""
+        checkpoint matches at today's default resolution. For the same reason the `resize_long_side`
+        of a config stored before `max_pixels` existed (640, the default then) is not read either."""
         known = {f.name for f in dataclasses.fields(cls)} - {"match"}
         fields_: dict[str, Any] = {k: (tuple(v) if k == "block_dims" else v) for k, v in d.items() if k in known}
         if isinstance(d.get("match"), Mapping):
-            match = MatchSettings.from_dict(d["match"])
+            stored = d["match"]
+            match = MatchSettings.from_dict(stored if "max_pixels" in stored
+                                            else {k: v for k, v in stored.items() if k != "resize_long_side"})
         else:
             match = MatchSettings.from_dict({k: v for k, v in d.items() if k != "resize_long_side"})
         return cls(**fields_, match=match)

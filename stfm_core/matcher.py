@@ -62,8 +62,8 @@ class Matcher:
     training and benchmarks); `Matcher.from_pretrained()` loads the embedded student. `overrides`
     are config fields or match settings (`Matcher.from_pretrained(threads=1, precision="bf16")`).
     `settings` (a `stfm_core.settings.MatchSettings`: `match_threshold`, `window_size`, `border_rm`,
-    `max_matches`, `resize_long_side`, `precision`, `threads`) applies to the next `match` call; each
-    setting is also an attribute (`matcher.match_threshold = 0.3`), checked when it is set.
+    `max_matches`, `resize_long_side`, `max_pixels`, `precision`, `threads`) applies to the next
+    `match` call; each setting is also an attribute (`matcher.match_threshold = 0.3`), checked when it is set.
     `threads` is applied to torch's process-wide thread count at each `match` call (0 = auto, see
     `stfm_core.settings.resolve_threads`): a script that sets `torch.set_num_threads(n)` itself and
     wants it kept passes `threads=n`.
@@ -108,6 +108,7 @@ class Matcher:
     border_rm = _Setting()
     max_matches = _Setting()
     resize_long_side = _Setting()
+    max_pixels = _Setting()
     precision = _Setting()
     threads = _Setting()
 
@@ -140,8 +141,8 @@ class Matcher:
         threads = resolve_threads(self.threads)
         if torch.get_num_threads() != threads:  # process-wide: torch has no per-call setting
             torch.set_num_threads(threads)
-        p0 = prepare(image0, depth0, self.resize_long_side, self.device)
-        p1 = prepare(image1, depth1, self.resize_long_side, self.device)
+        p0 = prepare(image0, depth0, self.resize_long_side, self.device, self.max_pixels)
+        p1 = prepare(image1, depth1, self.resize_long_side, self.device, self.max_pixels)
         mask0, mask1 = p0.mask, p1.mask
         if (mask0 is None) != (mask1 is None):  # masks come in pairs
             mask0 = mask0 if mask0 is not None else torch.ones_like(p0.rgb[:, 0], dtype=torch.bool)

@@ -90,27 +90,32 @@ def check_depth(depth: Optional[np.ndarray], image: np.ndarray, name: str) -> Op
     return d
 
 
-def network_size(width: int, height: int, long_side: Optional[int]) -> tuple[int, int, int, int]:
+def network_size(width: int, height: int, long_side: Optional[int],
+                 max_pixels: Optional[int] = None) -> tuple[int, int, int, int]:
     """(resized W, H, padded W, H) for an image of `width` x `height`.
 
-    `long_side` (MatchSettings.resize_long_side) is a cap: an image whose long side exceeds it is
-    downscaled so that its long side is `long_side` (aspect kept); a smaller image, or any image
-    when `long_side` is None, keeps its own size, since upscaling adds no detail, only work. Then
-    padded bottom-right up to a multiple of 8 (the coarse grid).
+    `long_side` (MatchSettings.resize_long_side) and `max_pixels` (MatchSettings.max_pixels) are caps:
+    an image whose long side exceeds `long_side`, or whose pixel count exceeds `max_pixels`, is
+    downscaled by the one factor that meets both (aspect kept); an image within both, or any image
+    when both are None, keeps its own size, since upscaling adds no detail, only work. Then padded
+    bottom-right up to a multiple of 8 (the coarse grid).
     """
     if long_side is not None and max(width, height) > long_side:
         s = long_side / max(width, height)
         width, height = max(8, round(width * s)), max(8, round(height * s))
+    if max_pixels is not None and width * height > max_pixels:
+        s = math.sqrt(max_pixels / (width * height))  # rounded down: the budget is never exceeded
+        width, height = max(8, math.floor(width * s)), max(8, math.floor(height * s))
     return (width, height, int(math.ceil(width / COARSE_SCALE) * COARSE_SCALE),
             int(math.ceil(height / COARSE_SCALE) * COARSE_SCALE))
 
 
 def prepare(image: np.ndarray, depth: Optional[np.ndarray], long_side: Optional[int],
-            device: torch.device) -> PreparedImage:
-    """Downscale to the `long_side` cap (area interpolation; see network_size), pad bottom-right to
-    multiples of 8."""
+            device: torch.device, max_pixels: Optional[int] = None) -> PreparedImage:
+    """Downscale to the `long_side` and `max_pixels` caps (area interpolation; see network_size), pad
+    bottom-right to multiples of 8."""
     h, w = image.shape[:2]
-    rw, rh, pw, ph = network_size(w, h, long_side)
+    rw, rh, pw, ph = network_size(w, h, long_side, max_pixels)
     if (rw, rh) != (w, h):
         image = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA)
         if depth is not None:

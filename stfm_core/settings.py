@@ -5,7 +5,7 @@ change of any of them through `check_setting`), `ModelConfig` carries the defaul
 was saved with, and the ROS node's parameter table, `config/matcher.yaml`, the bag replay, the
 evaluation CLI and the demo take their names, defaults and ranges from `SETTINGS`.
 
-Optional integers (`max_matches`, `resize_long_side`) are None for "no limit"; interfaces that
+Optional integers (`max_matches`, `resize_long_side`, `max_pixels`) are None for "no limit"; interfaces that
 cannot carry None (ROS parameters) write 0 for it (`SettingSpec.none_as`).
 """
 
@@ -63,9 +63,14 @@ class MatchSettings:
         None, "keep at most this many matches, strongest first", low=1, high=1_000_000, optional=True,
         none_doc="all")
     resize_long_side: Optional[int] = _setting(
-        640, "working resolution: an image whose long side exceeds this is downscaled to it (aspect kept); "
-        "a smaller one is matched at its own size, never upscaled. Lower is faster and less accurate "
-        "(README, Resolution)", low=64, high=2048, optional=True, none_doc="always the image's own size")
+        None, "working resolution cap on the long side: an image whose long side exceeds this is downscaled "
+        "to it (aspect kept); never upscaled. Lower is faster and less accurate (README, Resolution)",
+        low=64, high=2048, optional=True, none_doc="no long-side cap")
+    max_pixels: Optional[int] = _setting(
+        640 * 480, "working resolution cap in pixels: an image with more pixels than this is downscaled to fit "
+        "(aspect kept), so that any camera format costs at most a 640x480 frame's work; never upscaled; the "
+        "tighter of this and resize_long_side applies", low=4096, high=2048 * 2048, optional=True,
+        none_doc="no pixel cap")
     precision: str = _setting("fp32", "arithmetic of the network: fp32, or bf16 autocast (faster on CPUs with "
                               "bf16 instructions; matches differ slightly)", choices=PRECISIONS)
     threads: int = _setting(0, "CPU threads of torch (0 = auto: one per core less one, 1..4; 1 on two cores, "

@@ -615,7 +615,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     parser.add_argument("--frames", type=int, default=20, help="stereo frames in the sample bag (default 20)")
     parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
-                        help="image size (default 640x480: matched at its own size, the default resize_long_side)")
+                        help="image size (default 640x480: matched at its own size, the default max_pixels)")
     parser.add_argument("--fps", type=float, default=2.0,
                         help="frame rate of the sample bag (default 2: a CPU keeps up; faster input is dropped)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: recorded rate)")

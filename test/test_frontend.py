@@ -381,17 +381,20 @@ def test_matcher_must_have_match() -> None:
 
 
 def test_pixel_scale_follows_the_matchers_working_resolution(lite_checkpoint: Path) -> None:
-    """A 1241x376 KITTI frame is matched at 640x194: 1.94 image pixels per matcher pixel; an image
-    at or below 640 px, SIFT (full resolution) and resize_long_side None: 1. The replay's timing
-    wrapper passes the settings on, so the node and stfm-replay scale as eval_vo does."""
+    """A 1241x376 KITTI frame is matched at 1006x305 (the default pixel cap, a 640x480 frame's
+    pixels): 1.23 image pixels per matcher pixel; 1.94 at resize_long_side 640; an image at or below
+    640x480, SIFT (full resolution) and no caps: 1. The replay's timing wrapper passes the settings
+    on, so the node and stfm-replay scale as eval_vo does."""
     matcher = Matcher.from_pretrained(lite_checkpoint)
-    assert matcher.resize_long_side == 640
+    assert matcher.resize_long_side is None and matcher.max_pixels == 640 * 480
     kitti, vga, small = (376, 1241, 3), (480, 640, 3), (120, 160)
+    assert matcher_pixel_scale(matcher, kitti) == pytest.approx(1241 / 1006)
+    matcher.resize_long_side = 640
     assert matcher_pixel_scale(matcher, kitti) == pytest.approx(1241 / 640)
     assert matcher_pixel_scale(_TimedMatcher(matcher), kitti) == matcher_pixel_scale(matcher, kitti)
     assert matcher_pixel_scale(matcher, vga) == matcher_pixel_scale(matcher, small) == 1.0
     assert matcher_pixel_scale(SiftMatcher(), kitti) == matcher_pixel_scale(_TimedMatcher(SiftMatcher()), kitti) == 1.0
-    matcher.resize_long_side = None
+    matcher.resize_long_side = matcher.max_pixels = None
     assert matcher_pixel_scale(matcher, kitti) == 1.0
 
     config = FrontEndConfig()

@@ -19,10 +19,10 @@ pytestmark = pytest.mark.filterwarnings(r"ignore:Matcher\(.*random weights")
 
 def test_defaults_are_the_documented_ones() -> None:
     assert DEFAULTS == MatchSettings(match_threshold=0.2, window_size=5, border_rm=2, max_matches=None,
-                                     resize_long_side=640, precision="fp32", threads=0)
+                                     resize_long_side=None, max_pixels=640 * 480, precision="fp32", threads=0)
     assert preset("lite").match == preset("full").match == DEFAULTS  # no preset has its own resolution
     assert list(SETTINGS) == ["match_threshold", "window_size", "border_rm", "max_matches", "resize_long_side",
-                              "precision", "threads"]
+                              "max_pixels", "precision", "threads"]
     assert all(spec.doc for spec in SETTINGS.values())
 
 
@@ -64,6 +64,15 @@ def test_working_resolution_is_a_cap_never_an_upscale() -> None:
     assert network_size(1000, 300, 640) == (640, 192, 640, 192)
     assert network_size(1281, 700, None) == (1281, 700, 1288, 704)  # own size, padded to multiples of 8
     assert network_size(100, 60, 64) == (64, 38, 64, 40)
+    # the pixel cap (the default: a 640x480 frame's work for any camera format), the tighter cap wins
+    vga = 640 * 480
+    assert network_size(640, 480, None, vga) == (640, 480, 640, 480)
+    assert network_size(1280, 960, None, vga) == (640, 480, 640, 480)
+    assert network_size(1241, 376, None, vga) == (1006, 305, 1008, 312)  # KITTI: 2.5x the pixels of 640x194
+    assert network_size(1241, 376, 640, vga) == (640, 194, 640, 200)
+    assert network_size(320, 240, None, vga) == (320, 240, 320, 240)  # not upscaled
+    w, h, _, _ = network_size(900, 600, None, vga)
+    assert w * h <= vga and abs(w / h - 1.5) < 0.01
 
 
 def test_matcher_settings_object_and_attributes_are_one_thing() -> None:
@@ -93,7 +102,14 @@ def test_config_routes_setting_overrides_and_reads_old_flat_configs() -> None:
            "resize_long_side": 320, "max_matches": None}
     loaded = ModelConfig.from_dict(old)
     assert loaded.block_dims == (24, 32, 96) and loaded.match.border_rm == 1
-    assert loaded.match.resize_long_side == 640  # the old speed default is not a property of the weights
+    assert loaded.match.resize_long_side is None  # the old speed default is not a property of the weights
+    # a config stored before max_pixels existed: its resize_long_side (640, the default then) is not read
+    before_pixels = {**old, "match": {**DEFAULTS.to_dict(), "resize_long_side": 640, "border_rm": 1}}
+    del before_pixels["match"]["max_pixels"]
+    loaded = ModelConfig.from_dict(before_pixels)
+    assert loaded.match == DEFAULTS.replace(border_rm=1)
+    stored = ModelConfig.from_dict({**old, "match": DEFAULTS.replace(resize_long_side=800).to_dict()})
+    assert stored.match.resize_long_side == 800  # one stored with the pixel cap keeps its own
 
 
 def test_old_checkpoint_loads_with_todays_default_resolution(tmp_path) -> None:

@@ -69,15 +69,13 @@ def _shared_sets(root: Path) -> list[tuple[str, Optional[Path], str]]:
     return found
 
 
-def _make_methods(names: Sequence[str], weights: Optional[Path], resize_long_side: Optional[int],
-                  checkpoints: Sequence[str] = ()) -> list[Method]:
-    methods = [make_method(name, weights if name == "student" else None, resize_long_side)
-               for name in dict.fromkeys(names)]
+def _make_methods(names: Sequence[str], weights: Optional[Path], checkpoints: Sequence[str] = ()) -> list[Method]:
+    methods = [make_method(name, weights if name == "student" else None) for name in dict.fromkeys(names)]
     for spec in checkpoints:
         name, sep, path = spec.partition("=")
         if not sep or not name or not path:
             raise ValueError(f"--checkpoint expects NAME=PATH, got {spec!r}")
-        methods.append(make_method(name, Path(path), resize_long_side))
+        methods.append(make_method(name, Path(path)))
     return methods
 
 
@@ -105,8 +103,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         match_settings = settings_from_flags(args)
         estimators: list[Estimator] = [make_estimator(e) for e in dict.fromkeys(args.estimators or ["opencv"])]
-        methods = _make_methods(args.methods or ([] if args.checkpoint else ["sift"]), args.weights,
-                                args.resize_long_side, args.checkpoint)
+        methods = _make_methods(args.methods or ([] if args.checkpoint else ["sift"]), args.weights, args.checkpoint)
         apply_match_settings(methods, match_settings)
     except (StfmError, ImportError, ValueError) as exc:
         print(f"stfm eval: error: {exc}", file=sys.stderr)
@@ -124,7 +121,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     info: dict[str, object] = {
         "methods": [m.name for m in methods], "estimators": [e.name for e in estimators],
         "weights": str(args.weights) if args.weights else None, "max_pairs": args.max_pairs,
-        "resize_long_side": args.resize_long_side, "match_settings": match_settings,
+        "match_settings": match_settings,
         "skipped_datasets": {},
     }
     failed = False

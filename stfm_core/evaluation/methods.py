@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Union
 
-from stfm_core.matchers import EMBEDDED_NAMES, MATCHER_NAMES, PairMatcher, load_matcher
+from stfm_core.matchers import MATCHER_NAMES, PairMatcher, load_matcher
 
 METHOD_NAMES = MATCHER_NAMES  # the choices of ``stfm eval --method``
 
@@ -30,20 +30,15 @@ class Method:
         return self.matcher.is_teacher
 
 
-def make_method(name: str, source: Union[str, Path, None] = None,
-                resize_long_side: Optional[int] = None) -> Method:
+def make_method(name: str, source: Union[str, Path, None] = None) -> Method:
     """Method ``name`` loading ``source`` (default: ``name`` itself, e.g. "sift"; for "student" a
-    checkpoint path may replace the embedded weights). ``resize_long_side`` sets the working
-    resolution of the stfm models and checkpoints; the baselines and peers run at full size.
+    checkpoint path may replace the embedded weights). The stfm models and checkpoints match at
+    their default settings (`stfm eval` then applies its match-setting flags to them); the baselines
+    and peers run at full size.
 
     Raises CheckpointError / InputError / MissingDependencyError from `load_matcher`.
     """
-    source = name if source is None else source
-    is_stfm_model = name in EMBEDDED_NAMES or source != name
-    settings: dict[str, Any] = {}
-    if is_stfm_model and resize_long_side is not None:
-        settings["resize_long_side"] = resize_long_side
-    return Method(name, load_matcher(source, **settings))
+    return Method(name, load_matcher(name if source is None else source))
 
 
 __all__ = ["METHOD_NAMES", "Method", "make_method"]

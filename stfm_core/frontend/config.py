@@ -13,10 +13,10 @@ class FrontEndConfig:
 
     Pixel thresholds (the ``*_px`` fields) are in the pixels where the matcher localises its
     keypoints: the image's own for SIFT and the peers, the working resolution for a
-    `stfm_core.Matcher` that downscales a larger image (``resize_long_side``). `FrontEnd` turns them
-    into image pixels with `in_image_pixels`, so that a 1241x376 KITTI frame matched at 640x194
-    gets the tolerances the matcher's accuracy calls for (its errors in image pixels are ~1.9x
-    larger) and its coarse grid's spacing. Counts are not scaled: how many inliers make a pose
+    `stfm_core.Matcher` that downscales a larger image (``resize_long_side``, ``max_pixels``).
+    `FrontEnd` turns them into image pixels with `in_image_pixels`, so that a 1241x376 KITTI frame
+    matched at 1006x305 gets the tolerances the matcher's accuracy calls for (its errors in image
+    pixels are ~1.23x larger) and its coarse grid's spacing. Counts are not scaled: how many inliers make a pose
     trustworthy does not depend on the image's size.
 
     Tracking status (per frame, against the current keyframe):

@@ -105,13 +105,13 @@ def matcher_pixel_scale(matcher: object, image_shape: tuple[int, ...]) -> float:
     """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in an image
     of ``image_shape`` (H, W, ...): > 1 when a matcher with match settings (``settings``, a
     `MatchSettings`: `stfm_core.Matcher` or a wrapper that forwards them) downscales the image to
-    its ``resize_long_side``; 1 for an image at or below that size and for matchers that work at
+    its ``resize_long_side`` / ``max_pixels`` caps; 1 for an image within them and for matchers that work at
     the image's own size (SIFT, ORB, the peers)."""
     settings = getattr(matcher, "settings", None)
     if not isinstance(settings, MatchSettings):
         return 1.0
     height, width = image_shape[:2]
-    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side)
+    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side, settings.max_pixels)
     return max(width, height) / max(working_width, working_height)
 
 
