@@ -188,4 +188,12 @@ def test_student_from_checkpoint_end_to_end(shared_root: Path, tmp_path: Path) -
     assert rc == 0
     results = json.loads((out / "results.json").read_text())["oxford-affine"]
     assert set(results) == {"student", "sift"} and results["student"]["pairs"] == 1
-    assert json.loads((out / "run_info.json").read_text())["weights"] == str(ckpt)
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["weights"] == str(ckpt) and info["match_settings"] == {"resize_long_side": 160}
+    # 0 is "no long-side cap" (as in ROS); the pixel cap is a setting like the others
+    rc = main(["--dataset", "oxford-affine", "--root", str(shared_root / "planar"), "--method", "student",
+               "--weights", str(ckpt), "--resize-long-side", "0", "--max-pixels", "20000", "--max-pairs", "1",
+               "--out", str(tmp_path / "eval0"), "--no-progress"])
+    assert rc == 0
+    info = json.loads((tmp_path / "eval0" / "run_info.json").read_text())
+    assert info["match_settings"] == {"resize_long_side": None, "max_pixels": 20000}
