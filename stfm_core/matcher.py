@@ -141,8 +141,8 @@ class Matcher:
         threads = resolve_threads(self.threads)
         if torch.get_num_threads() != threads:  # process-wide: torch has no per-call setting
             torch.set_num_threads(threads)
-        p0 = prepare(image0, depth0, self.resize_long_side, self.device, self.max_pixels)
-        p1 = prepare(image1, depth1, self.resize_long_side, self.device, self.max_pixels)
+        p0 = prepare(image0, depth0, self.resize_long_side, self.device, max_pixels=self.max_pixels)
+        p1 = prepare(image1, depth1, self.resize_long_side, self.device, max_pixels=self.max_pixels)
         mask0, mask1 = p0.mask, p1.mask
         if (mask0 is None) != (mask1 is None):  # masks come in pairs
             mask0 = mask0 if mask0 is not None else torch.ones_like(p0.rgb[:, 0], dtype=torch.bool)

@@ -95,10 +95,10 @@ def network_size(width: int, height: int, long_side: Optional[int],
     """(resized W, H, padded W, H) for an image of `width` x `height`.
 
     `long_side` (MatchSettings.resize_long_side) and `max_pixels` (MatchSettings.max_pixels) are caps:
-    an image whose long side exceeds `long_side`, or whose pixel count exceeds `max_pixels`, is
-    downscaled by the one factor that meets both (aspect kept); an image within both, or any image
-    when both are None, keeps its own size, since upscaling adds no detail, only work. Then padded
-    bottom-right up to a multiple of 8 (the coarse grid).
+    an image whose long side exceeds `long_side` is downscaled to it (rounded), then one whose pixel
+    count still exceeds `max_pixels` is downscaled to fit (rounded down), aspect kept. An image within
+    both, or any image when both are None, keeps its own size, since upscaling adds no detail, only
+    work. Then padded bottom-right up to a multiple of 8 (the coarse grid).
     """
     if long_side is not None and max(width, height) > long_side:
         s = long_side / max(width, height)

@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from stfm_core.data.street import STREET, StreetConfig, StreetScenes, sample_street
+from stfm_core.data.street import STREET, StreetConfig, StreetScenes, sample_street, sample_street_intrinsics
 from stfm_core.data.synthetic import (
     SyntheticScenes,
     look_at,
@@ -163,9 +163,7 @@ def render_drive(seed: int, n_frames: int, size: tuple[int, int] = (640, 192), t
     generator = StreetScenes(texture_dir, size, preset, photometric)
     rng = np.random.default_rng(seed)
     scene = sample_street(rng, generator.atlas, preset)
-    width, height = generator.size
-    focal = (width / 2) / math.tan(np.deg2rad(rng.uniform(*preset.hfov_deg)) / 2)
-    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
+    K = sample_street_intrinsics(rng, generator.size, preset, principal_jitter=0.0)
     length, street_width = scene.room_size[:2]
     lane = min(1.0, street_width / 2 - 0.4)
     step = float(rng.uniform(*_DRIVE_STEP_M[preset.name]))

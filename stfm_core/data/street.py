@@ -192,14 +192,25 @@ def _camera(rng: np.random.Generator, scene: Scene, preset: StreetConfig, x: flo
     return look_at(eye, eye + forward, float(np.deg2rad(rng.normal(0.0, 1.0))))
 
 
+def sample_street_intrinsics(rng: np.random.Generator, size: tuple[int, int], preset: StreetConfig,
+                             principal_jitter: float = 0.02) -> np.ndarray:
+    """(3, 3) K of a camera of ``size`` (W, H) with the preset's horizontal field of view, its principal
+    point off the centre by up to ``principal_jitter`` of the image size."""
+    width, height = size
+    focal = (width / 2) / math.tan(np.deg2rad(rng.uniform(*preset.hfov_deg)) / 2)
+    if principal_jitter:
+        cx = (width - 1) / 2 + rng.uniform(-principal_jitter, principal_jitter) * width
+        cy = (height - 1) / 2 + rng.uniform(-principal_jitter, principal_jitter) * height
+    else:
+        cx, cy = (width - 1) / 2, (height - 1) / 2
+    return np.array([[focal, 0, cx], [0, focal, cy], [0, 0, 1.0]])
+
+
 def sample_street_geometry(rng: np.random.Generator, atlas: TextureAtlas, size: tuple[int, int],
                            preset: StreetConfig) -> StreetGeometry:
     """Scene, shared K and the two camera poses (camera 1 ahead of camera 0 or, swapped, behind it)."""
     scene = sample_street(rng, atlas, preset)
-    width, height = size
-    focal = (width / 2) / math.tan(np.deg2rad(rng.uniform(*preset.hfov_deg)) / 2)
-    K = np.array([[focal, 0, (width - 1) / 2 + rng.uniform(-0.02, 0.02) * width],
-                  [0, focal, (height - 1) / 2 + rng.uniform(-0.02, 0.02) * height], [0, 0, 1.0]])
+    K = sample_street_intrinsics(rng, size, preset)
     length, street_width = scene.room_size[:2]
     lane = min(1.0, street_width / 2 - 0.4)
     x0 = float(rng.uniform(2.0, 0.3 * length))
@@ -262,4 +273,4 @@ class StreetScenes:
                         name=f"{self.preset.name}_{seed}")
 
 
-__all__ = ["CORRIDOR", "STREET", "StreetConfig", "StreetScenes", "sample_street"]
+__all__ = ["CORRIDOR", "STREET", "StreetConfig", "StreetScenes", "sample_street", "sample_street_intrinsics"]
