@@ -32,7 +32,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 from tqdm import tqdm
@@ -47,6 +47,7 @@ from stfm_core.frontend import FrameResult, FrontEnd, FrontEndConfig, TrackingSt
 from stfm_core.geometry import rotation_to_quaternion, se3_inverse  # noqa: E402
 from stfm_core.image_io import read_rgb  # noqa: E402
 from stfm_core.matchers import PairMatcher, load_matcher  # noqa: E402
+from stfm_core.settings import add_setting_flags, settings_from_flags  # noqa: E402
 
 KITTI_FPS = 10.0  # the clips carry no time stamps; KITTI odometry runs at 10 Hz
 
@@ -257,51 +258,50 @@ def plot(runs: list[Run], path: Path) -> None:
 VO_METHODS = ("stfm", "sift", "orb", "xfeat", "xfeat_star", "xfeat_lighterglue", "aliked_lightglue")
 
 
-def make_matchers(methods: list[str], weights: Optional[Path],
-                  resize_long_side: Optional[int]) -> dict[str, PairMatcher]:
+def make_matchers(methods: list[str], weights: Optional[Path], settings: dict[str, Any]) -> dict[str, PairMatcher]:
     """Method name -> matcher, by `stfm_core.matchers.load_matcher` ("stfm": the embedded student or
-    ``weights``, at ``resize_long_side`` if given; the others at full size with their defaults)."""
-    from stfm_core.errors import StfmError
-
-    unknown = [m for m in methods if m not in VO_METHODS]
-    if unknown:
-        raise SystemExit(f"unknown methods {unknown}; choose from {', '.join(VO_METHODS)}")
-    matchers: dict[str, PairMatcher] = {}
-    for method in methods:
-        settings = {"resize_long_side": resize_long_side} if method == "stfm" and resize_long_side else {}
-        try:
-            matchers[method] = load_matcher((weights or "student") if method == "stfm" else method, **settings)
-        except StfmError as exc:
-            raise SystemExit(f"cannot load {method}: {exc}") from None
-    return matchers
+    ``weights`` with the match ``settings`` given; the others at full size with their defaults).
+    Raises StfmError (a checkpoint that cannot load) and ImportError (a peer not installed)."""
+    return {method: load_matcher((weights or "student") if method == "stfm" else method,
+                                 **(settings if method == "stfm" else {}))
+            for method in methods}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, required=True, metavar="DIR",
                         help="the shared evaluation data (holds tum-rgbd/ and kitti-odometry/), e.g. ../shared/data")
     parser.add_argument("--methods", default="stfm,sift",
                         help=f"comma-separated, from: {', '.join(VO_METHODS)} (the peers need requirements-peers.txt)")
     parser.add_argument("--weights", type=Path, default=None, help="checkpoint for stfm (default: embedded student)")
-    parser.add_argument("--resize-long-side", type=int, default=None, help="stfm working resolution override")
     parser.add_argument("--sequences", default=None, help="comma-separated subset (default: all)")
     parser.add_argument("--max-frames", type=int, default=None, help="first N frames of each sequence")
     parser.add_argument("--scale-free", action="store_true", help="ignore depth (fr1_xyz) and run scale-free")
-    parser.add_argument("--threads", type=int, default=2, help="torch / OpenCV threads")
     parser.add_argument("--out", type=Path, default=Path("out/eval_vo"))
+    add_setting_flags(parser.add_argument_group(
+        "match settings of stfm (the node's parameters, as in stfm eval; default: the Matcher's); "
+        "--threads also sets OpenCV's and the other methods' torch threads"))
     args = parser.parse_args(argv)
 
     import cv2
     import torch
 
-    torch.set_num_threads(args.threads)
-    cv2.setNumThreads(args.threads)
     if not args.data.is_dir():
-        raise SystemExit(f"no data folder {args.data}")
+        parser.error(f"no data folder {args.data}")
     if args.max_frames is not None and args.max_frames < 2:
-        raise SystemExit("--max-frames must be >= 2")
-    matchers = make_matchers([m.strip() for m in args.methods.split(",") if m.strip()], args.weights,
-                             args.resize_long_side)
+        parser.error("--max-frames must be >= 2")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in VO_METHODS]
+    if unknown:
+        parser.error(f"unknown methods {unknown}; choose from {', '.join(VO_METHODS)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+        cv2.setNumThreads(args.threads)  # SIFT / ORB and the RANSAC of the front end: the same budget for all
+    try:
+        matchers = make_matchers(methods, args.weights, settings_from_flags(args))
+    except (StfmError, ImportError) as exc:
+        parser.error(str(exc))
     names = [s.strip() for s in args.sequences.split(",")] if args.sequences else None
     sequences = find_sequences(args.data, names, args.max_frames)
     args.out.mkdir(parents=True, exist_ok=True)

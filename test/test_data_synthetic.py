@@ -302,6 +302,20 @@ def test_sequence_is_deterministic_and_noisy_by_default() -> None:
     assert not np.array_equal(a[0].left, a[1].left)
 
 
+def test_orbit_is_the_rigs_left_camera(exact_sequence: list[StereoFrame]) -> None:
+    """render_orbit (the suite's room clips) renders the left camera only: the same path, K and, without
+    sensor noise, the same images and depth as render_sequence's left camera."""
+    from stfm_core.data.sequence import render_orbit
+    orbit = render_orbit(4, 6, size=(160, 120), config=EXACT)
+    assert len(orbit) == len(exact_sequence)
+    for mono, stereo in zip(orbit, exact_sequence):
+        assert mono.stamp_s == stereo.stamp_s
+        np.testing.assert_array_equal(mono.T_world_camera, stereo.T_world_left)
+        np.testing.assert_array_equal(mono.K, stereo.K)
+        np.testing.assert_array_equal(mono.image, stereo.left)
+        np.testing.assert_array_equal(mono.depth, stereo.left_depth)
+
+
 def test_drives_move_forward_smoothly_with_exact_depth() -> None:
     """render_drive (the promotion suite's street and corridor clips): constant forward speed at 10 Hz,
     the heading weaving a little, and depth that reprojects each frame onto the next."""

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 import warnings
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from stfm_core.evaluation.estimators import OpenCVEstimator
 from stfm_core.evaluation.methods import Method
 from stfm_core.evaluation.readers import open_dataset
 from stfm_core.evaluation.runner import run_dataset
+from stfm_core.settings import add_setting_flags, settings_from_flags
 
 SIZE = (640, 480)
 K = np.array([[520.0, 0.0, 319.5], [0.0, 520.0, 239.5], [0.0, 0.0, 1.0]])
@@ -197,3 +200,28 @@ def test_student_from_checkpoint_end_to_end(shared_root: Path, tmp_path: Path) -
     assert rc == 0
     info = json.loads((tmp_path / "eval0" / "run_info.json").read_text())
     assert info["match_settings"] == {"resize_long_side": None, "max_pixels": 20000}
+
+
+def test_vo_script_takes_the_shared_setting_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """scripts/eval_vo.py reads stfm's match settings with the flags of `stfm eval` (0 = no long-side
+    cap, as in ROS) and answers a user's mistake with a message and exit 2."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("eval_vo", Path(__file__).parents[1] / "scripts" / "eval_vo.py")
+    assert spec is not None and spec.loader is not None
+    eval_vo = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "eval_vo", eval_vo)  # its dataclasses look their module up there
+    spec.loader.exec_module(eval_vo)
+    for mistake in (["--resize-long-side", "5"], ["--methods", "nope"], ["--max-frames", "1"],
+                    ["--weights", str(tmp_path / "missing.pt")]):
+        with pytest.raises(SystemExit) as exited:
+            eval_vo.main(["--data", str(tmp_path), "--methods", "stfm", *mistake])
+        assert exited.value.code == 2, mistake
+        err = capsys.readouterr().err
+        assert "error:" in err and "Traceback" not in err
+    parser = argparse.ArgumentParser()
+    add_setting_flags(parser)
+    given = settings_from_flags(parser.parse_args(["--resize-long-side", "0", "--max-pixels", "20000"]))
+    matcher = eval_vo.make_matchers(["stfm"], None, given)["stfm"]
+    assert matcher.resize_long_side is None and matcher.max_pixels == 20000

@@ -173,13 +173,13 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
 
 
 def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path: Path) -> None:
-    """`--suite`: every pair family at 640x480 plus streets and corridors at 640x192, the clips through the
+    """`--suite`: every pair family at 640x480 plus streets and corridors at 1008x304, the clips through the
     front end, and the rule's verdict for each candidate against the first checkpoint (nowhere more than 3
     points behind at AUC@10)."""
     from stfm_core.training.validate import promotion_verdicts
     from stfm_core.training.validation import PROMOTION_SUITE
     verdicts = promotion_verdicts({"base": [50.0, 60.0], "close": [47.5, 70.0], "worse": [46.0, 90.0]},
-                                  ["rooms 640x480", "street 640x192"])
+                                  ["rooms 640x480", "street 1008x304"])
     assert "close: met (worst rooms 640x480 -2.5); mean AUC@10 58.8 against 55.0" in verdicts
     assert "worse: NOT met (worst rooms 640x480 -4.0)" in verdicts
     torch.set_num_threads(1)
@@ -200,8 +200,8 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith("| a |") or line.startswith("| b |")]
     assert len(rows) == 2 * len(PROMOTION_SUITE) == 20
-    assert "| a | street | 640x192 | 1 |" in out.stdout
-    for clip in ("room_clip | 640x480", "street_drive | 640x192", "corridor_walk | 640x192"):
+    assert "| a | street | 1008x304 | 1 |" in out.stdout
+    for clip in ("room_clip | 640x480", "street_drive | 1008x304", "corridor_walk | 1008x304"):
         row = next(line for line in rows if f"| a | {clip} | 1 |" in line)
         auc5, auc10, auc20, valid, matches = (float(x) for x in row.strip("| ").split("|")[4:])
         assert 0 <= auc5 <= auc10 <= auc20 <= 100 and 0 <= valid <= 100 and matches >= 0, row

@@ -1,10 +1,10 @@
 """Short synthetic sequences: one static scene, a camera moving smoothly through it.
 
 `render_sequence`: a stereo RGB-D rig circling in a room, for replaying through the matcher (the
-bag-replay task writes it into a rosbag). `render_drive`: one camera driving down a street (or
-walking a corridor), KITTI-like, for the sequence check of the promotion suite. Both use the pair
-generators' scenes, cameras and sensor models (``synthetic*.py``, ``street.py``); only the
-trajectories are new.
+bag-replay task writes it into a rosbag); `render_orbit`: its left camera alone. `render_drive`: one
+camera driving down a street (or walking a corridor), KITTI-like. The last two are the clips of the
+promotion suite's sequence check. All use the pair generators' scenes, cameras and sensor models
+(``synthetic*.py``, ``street.py``); only the trajectories are new.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from stfm_core.data.synthetic import (
     sample_look_target,
     worth_matching,
 )
-from stfm_core.data.synthetic_render import cast_rays, sample_exposure
+from stfm_core.data.synthetic_render import Exposure, cast_rays, sample_exposure
 from stfm_core.data.synthetic_scene import PinholeView, Scene, SyntheticConfig
 
 
@@ -106,6 +106,21 @@ def _sample_trajectory(rng: np.random.Generator, scene: Scene, K: np.ndarray, si
     raise RuntimeError("no free smooth trajectory found in the scene; the samplers are broken")
 
 
+def _orbit(seed: int, n_frames: int, size: tuple[int, int], stereo_baseline: float, texture_dir: Optional[Path],
+           config: SyntheticConfig) -> tuple[SyntheticScenes, np.random.Generator, Scene, np.ndarray, _Trajectory,
+                                             Exposure]:
+    """The room, intrinsics, rig trajectory and exposure of one seed, and the generator left for the
+    sensor noise: shared by the stereo rig and its left camera alone."""
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    generator = SyntheticScenes(texture_dir, size, config)
+    rng = np.random.default_rng(seed)
+    scene = generator.sample_scene(rng)
+    K = sample_intrinsics(rng, generator.size, config)
+    trajectory = _sample_trajectory(rng, scene, K, generator.size, n_frames, stereo_baseline, config)
+    return generator, rng, scene, K, trajectory, sample_exposure(rng, config)
+
+
 def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240), stereo_baseline: float = 0.1,
                     texture_dir: Optional[Path] = None, fps: float = 30.0,
                     config: SyntheticConfig = SyntheticConfig()) -> list[StereoFrame]:
@@ -114,14 +129,7 @@ def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240)
     The camera circles at constant speed (2-5 cm per frame, about 1-2 degrees of turn per frame);
     both cameras share one exposure setting (a synchronised rig) but get their own sensor noise.
     """
-    if n_frames < 1:
-        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
-    generator = SyntheticScenes(texture_dir, size, config)
-    rng = np.random.default_rng(seed)
-    scene = generator.sample_scene(rng)
-    K = sample_intrinsics(rng, generator.size, config)
-    trajectory = _sample_trajectory(rng, scene, K, generator.size, n_frames, stereo_baseline, config)
-    exposure = sample_exposure(rng, config)
+    generator, rng, scene, K, trajectory, exposure = _orbit(seed, n_frames, size, stereo_baseline, texture_dir, config)
     T_left_right = np.eye(4)
     T_left_right[0, 3] = stereo_baseline
     frames = []
@@ -133,6 +141,21 @@ def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240)
             stamp_s=i / fps, left=left.image, right=right.image, left_depth=left.depth, right_depth=right.depth,
             K=K.copy(), T_world_left=T_world_left, T_left_right=T_left_right.copy(),
         ))
+    return frames
+
+
+def render_orbit(seed: int, n_frames: int, size: tuple[int, int] = (320, 240), texture_dir: Optional[Path] = None,
+                 fps: float = 30.0, config: SyntheticConfig = SyntheticConfig()) -> list["MonoFrame"]:
+    """The left camera of `render_sequence`'s rig alone, at half the rendering cost: the same room,
+    intrinsics, path and exposure for a seed; only the sensor noise differs (no right camera draws
+    from the generator between frames)."""
+    generator, rng, scene, K, trajectory, exposure = _orbit(seed, n_frames, size, 0.1, texture_dir, config)
+    frames = []
+    for i in range(n_frames):
+        T_world_camera = trajectory.pose(i)
+        view = generator.capture(scene, PinholeView(K, T_world_camera, generator.size), exposure, rng)
+        frames.append(MonoFrame(stamp_s=i / fps, image=view.image, depth=view.depth, K=K.copy(),
+                                T_world_camera=T_world_camera))
     return frames
 
 

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..data.sequence import MonoFrame, render_drive, render_sequence
+from ..data.sequence import MonoFrame, render_drive, render_orbit
 from ..data.street import CORRIDOR, STREET
 from ..evaluation.trajectory import pose_error_deg
 from ..frontend import FrontEnd, FrontEndConfig, TrackingStatus
@@ -27,7 +27,7 @@ from ..geometry import pose_auc, se3_inverse
 from ..matcher import Matcher
 from ..model import STFMNet
 
-# room_clip: the stereo rig's left camera circling in a room at 30 Hz (render_sequence, 2-5 cm a frame);
+# room_clip: the stereo rig's left camera circling in a room at 30 Hz (render_orbit, 2-5 cm a frame);
 # street_drive and corridor_walk: forward motion at 10 Hz (render_drive), KITTI-like
 SEQUENCE_FAMILIES = ("room_clip", "street_drive", "corridor_walk")
 SEQUENCE_FRAMES = 12
@@ -43,8 +43,7 @@ def validation_sequences(count: int, width: int, height: int, texture_dir: Optio
     clips = []
     for seed in list(VALIDATION_SEEDS)[:count]:
         if family == "room_clip":
-            stereo = render_sequence(seed, frames, (width, height), texture_dir=textures)
-            clips.append(tuple(MonoFrame(f.stamp_s, f.left, f.left_depth, f.K, f.T_world_left) for f in stereo))
+            clips.append(tuple(render_orbit(seed, frames, (width, height), textures)))
         elif family in ("street_drive", "corridor_walk"):
             preset = STREET if family == "street_drive" else CORRIDOR
             clips.append(tuple(render_drive(seed, frames, (width, height), textures, preset)))

@@ -32,7 +32,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--checkpoint", action="append", required=True, metavar="NAME=PATH")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     parser.add_argument("--pairs", type=int, default=24, help="held-out seeds per pair family")
-    parser.add_argument("--clips", type=int, default=12, help="held-out clips per sequence family")
+    parser.add_argument("--clips", type=int, default=24, help="held-out clips per sequence family")
     parser.add_argument("--clip-frames", type=int, default=SEQUENCE_FRAMES,
                         help="frames per clip (each through the front end)")
     parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES + SEQUENCE_FAMILIES,
@@ -42,7 +42,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help="theta_c for every checkpoint (default: each one's own setting)")
     parser.add_argument("--suite", action="store_true",
                         help="the promotion suite (every pair family at 640x480, streets and corridors also at "
-                             "640x192, then the clips through the front end) instead of --family / --size; the first "
+                             "1008x304, then the clips through the front end) instead of --family / --size; the first "
                              "checkpoint is the baseline the others are judged against by the promotion rule")
     args = parser.parse_args(argv)
     if args.clips < 1 or args.clip_frames < 2 or args.pairs < 1:

@@ -18,12 +18,13 @@ from ..preprocess import normalise_images
 
 VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
 # The promotion suite: (family, width, height). Every pair family at 640x480, the resolution users run, and
-# the forward-motion families again at 640x192, the format a 1241x376 car camera (KITTI's) has at long side
-# 640: there the coarse grid is 80 x 24 cells, and a student can gain at 640x480 yet not there. Then the
-# clips of `sequence_validation.py` through the front end, in the same formats.
+# the forward-motion families again at 1008x304, the format a 1241x376 car camera (KITTI's) is matched at
+# under the default pixel cap (1006x305): there the coarse grid is 126 x 38 cells, and a student can gain
+# at 640x480 yet not there. Then the clips of `sequence_validation.py` through the front end, in the same
+# formats.
 PROMOTION_SUITE: tuple[tuple[str, int, int], ...] = (
-    *((family, 640, 480) for family in VALIDATION_FAMILIES), ("street", 640, 192), ("corridor", 640, 192),
-    ("room_clip", 640, 480), ("street_drive", 640, 192), ("corridor_walk", 640, 192))
+    *((family, 640, 480) for family in VALIDATION_FAMILIES), ("street", 1008, 304), ("corridor", 1008, 304),
+    ("room_clip", 640, 480), ("street_drive", 1008, 304), ("corridor_walk", 1008, 304))
 # A candidate replaces the embedded weights only if it is nowhere more than this behind them at AUC@10.
 PROMOTION_MAX_LOSS = 3.0
 
