@@ -106,6 +106,11 @@ def _sample_trajectory(rng: np.random.Generator, scene: Scene, K: np.ndarray, si
     raise RuntimeError("no free smooth trajectory found in the scene; the samplers are broken")
 
 
+# m, left to right camera of the rig; render_orbit's path is checked free for the right camera too, so
+# that a seed gives the same path with or without it
+RIG_BASELINE_M = 0.1
+
+
 def _orbit(seed: int, n_frames: int, size: tuple[int, int], stereo_baseline: float, texture_dir: Optional[Path],
            config: SyntheticConfig) -> tuple[SyntheticScenes, np.random.Generator, Scene, np.ndarray, _Trajectory,
                                              Exposure]:
@@ -121,8 +126,8 @@ def _orbit(seed: int, n_frames: int, size: tuple[int, int], stereo_baseline: flo
     return generator, rng, scene, K, trajectory, sample_exposure(rng, config)
 
 
-def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240), stereo_baseline: float = 0.1,
-                    texture_dir: Optional[Path] = None, fps: float = 30.0,
+def render_sequence(seed: int, n_frames: int, size: tuple[int, int] = (320, 240),
+                    stereo_baseline: float = RIG_BASELINE_M, texture_dir: Optional[Path] = None, fps: float = 30.0,
                     config: SyntheticConfig = SyntheticConfig()) -> list[StereoFrame]:
     """``n_frames`` stereo RGB-D frames at ``fps`` of one synthetic room, deterministic by seed.
 
@@ -149,7 +154,7 @@ def render_orbit(seed: int, n_frames: int, size: tuple[int, int] = (320, 240), t
     """The left camera of `render_sequence`'s rig alone, at half the rendering cost: the same room,
     intrinsics, path and exposure for a seed; only the sensor noise differs (no right camera draws
     from the generator between frames)."""
-    generator, rng, scene, K, trajectory, exposure = _orbit(seed, n_frames, size, 0.1, texture_dir, config)
+    generator, rng, scene, K, trajectory, exposure = _orbit(seed, n_frames, size, RIG_BASELINE_M, texture_dir, config)
     frames = []
     for i in range(n_frames):
         T_world_camera = trajectory.pose(i)
