@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One prepared training run on a GPU machine, with that machine's own python3 and PYTHONPATH=. (no venv,
-# no package registry needed): fine-tune the student at 640x480 on data mix v2 for a fixed wall time,
+# no package registry needed): fine-tune the student at the matcher's formats (640x480, and 1008x304, KITTI's
+# under the pixel cap) on data mix v1+v2 for a fixed wall time,
 # bf16 autocast on CUDA, checkpoints every 2 minutes; bring OUT/model.pt back.
 #   scripts/train_gpu.sh [MINUTES] [GPUS] [OUT] [INIT] [MODEL]
 # MODEL: a preset of stfm_core/config.py, the one INIT was trained as: lite_xfeat (the default, the
@@ -28,7 +29,7 @@ WORKERS=$(( $(nproc) / GPUS - 1 ))
 # Ground-truth supervision only: the embedded teacher was trained at 320x240 on rooms (before the fp32
 # fix of the fine level) and has not seen streets, rotations or scale changes (see the model card).
 "$PY" -m torch.distributed.run --standalone --nproc_per_node "$GPUS" -m stfm_core.cli train student \
-  --model "$MODEL" --unimodal --init "$INIT" --out "$OUT" --size 640 480 --data-mix v2 --batch-size 8 --workers "$WORKERS" \
+  --model "$MODEL" --unimodal --init "$INIT" --out "$OUT" --size 640 480 --size-cycle 640x480 1008x304 --data-mix v1+v2 --batch-size 8 --workers "$WORKERS" \
   --lr 4e-4 --warmup 100 --steps 20000 --minutes "$MINUTES" --checkpoint-minutes 2 --val-every 1000 \
   --val-pairs 32 --resume "${TEX[@]}"
 ls -l "$OUT/model.pt"

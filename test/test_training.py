@@ -13,6 +13,8 @@ import pytest
 import torch
 
 from stfm_core.checkpoints import INPUT_CONV, read_file
+from stfm_core.errors import InputError
+from stfm_core.preprocess import normalise_images
 from stfm_core.training import TrainConfig, Trainer
 from stfm_core.training.trainer import SeedDataset, StepSampler, lr_factor, sample_seed
 
@@ -142,6 +144,47 @@ def test_freeze_batchnorm_keeps_the_statistics_and_trains_the_rest(tmp_path: Pat
     statistics = [k for k in before if "running_" in k or "num_batches" in k]
     assert statistics and all(torch.equal(before[k], after[k]) for k in statistics)
     assert any(not torch.equal(before[k], after[k]) for k in params(before))
+
+
+def test_fine_only_keeps_the_coarse_matches_and_trains_their_refinement(tmp_path: Path) -> None:
+    """--fine-only: every tensor that decides the coarse matches (statistics included) stays the init's, so
+    the coarse matches of a pair are the same; the top-down branch and the fine level train."""
+    torch.set_num_threads(1)
+    unimodal = dict(role="student", use_mqd=False, use_attentive=False, **SMALL)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "source"), max_steps=1, **unimodal)).run()
+    init = str(tmp_path / "source" / "model.pt")
+    trainer = Trainer(TrainConfig(out_dir=str(tmp_path / "fine"), max_steps=2, init_checkpoint=init, fine_only=True,
+                                  seed=5, **unimodal))
+    net = trainer.net
+    coarse = {f"{name}.{k}" for name, module in net.named_children() for k in module.state_dict()
+              if any(module is m for m in net.coarse_modules())}
+    coarse |= {f"backbone.{name}.{k}" for name, module in net.backbone.named_children()
+               for k in module.state_dict() if name not in net.backbone.TOP_DOWN}
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    pair = SeedDataset([(160, 120)], None)[3]
+
+    def matches() -> object:
+        net.eval()
+        with torch.no_grad():
+            x0, x1 = (normalise_images(torch.from_numpy(im).permute(2, 0, 1)[None].float() / 255, 3)
+                      for im in (pair.image0, pair.image1))
+            return net(x0, x1, match_threshold=0.0)
+    first = matches()
+    trainer.run()
+    after = net.state_dict()
+    assert any(k.startswith("backbone.layer3") for k in coarse) and any(k.startswith("loftr_coarse") for k in coarse)
+    assert all(torch.equal(before[k], after[k]) for k in coarse)
+    trained = [k for k in params(before) if k not in coarse]
+    assert all(k.startswith(("backbone.layer1_outconv", "backbone.layer2_outconv", "fine_", "loftr_fine"))
+               for k in trained)
+    assert any(not torch.equal(before[k], after[k]) for k in trained)
+    second = matches()
+    assert len(first.confidence) > 0
+    torch.testing.assert_close(second.confidence, first.confidence, rtol=0, atol=0)
+    torch.testing.assert_close(second.keypoints1_c, first.keypoints1_c, rtol=0, atol=0)
+    assert not torch.equal(second.keypoints1, first.keypoints1)
+    with pytest.raises(InputError, match="--init"):
+        Trainer(TrainConfig(out_dir=str(tmp_path / "none"), max_steps=1, fine_only=True, **unimodal))
 
 
 def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Path) -> None:

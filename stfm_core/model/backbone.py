@@ -92,6 +92,12 @@ class TopDownFPN(nn.Module):
         self.layer1_outconv = nn.Conv2d(half_in, d2, 1, bias=bias)
         self.layer1_outconv2 = nn.Sequential(conv3x3(d2, d2), nn.BatchNorm2d(d2), nn.LeakyReLU(), conv3x3(d2, d1))
 
+    TOP_DOWN = ("layer2_outconv", "layer2_outconv2", "layer1_outconv", "layer1_outconv2")
+
+    def bottom_up_modules(self) -> list[nn.Module]:
+        """The layers of `bottom_up` (everything but the top-down branch): all the coarse map depends on."""
+        return [module for name, module in self.named_children() if name not in self.TOP_DOWN]
+
     def bottom_up(self, x: Tensor) -> Pyramid:
         raise NotImplementedError
 

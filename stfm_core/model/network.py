@@ -81,6 +81,11 @@ class STFMNet(nn.Module):
         self.fine_preprocess = FineWindows(config.d_coarse, config.d_fine, config.concat_coarse_feat)
         self.loftr_fine = FeatureTransformer(config.d_fine, config.fine_nhead, ["self", "cross"] * config.fine_layers)
 
+    def coarse_modules(self) -> list[nn.Module]:
+        """What decides the coarse matches: the backbone's bottom-up and the coarse transformer (the
+        fine map's top-down branch, the fine windows and the fine transformer only refine them)."""
+        return [*self.backbone.bottom_up_modules(), self.pos_encoding, self.loftr_coarse]
+
     def encode(self, image0: Tensor, image1: Tensor, mask0: Optional[Tensor] = None,
                mask1: Optional[Tensor] = None) -> CoarseFeatures:
         """image* (B, in_channels, H*, W*) normalised, H and W multiples of 8; mask* (B, H*, W*) bool

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-att", action="store_true", help="student with MQD but without the attentive loss")
     p.add_argument("--freeze-pretrained", action="store_true",
                    help="lite_xfeat: keep XFeat's pretrained CNN as released (no gradient, BatchNorm in eval mode)")
+    p.add_argument("--fine-only", action="store_true",
+                   help="fine-tune the sub-pixel refinement only (top-down branch, fine windows, fine transformer); "
+                   "what finds the coarse matches stays the --init weights'")
     p.add_argument("--model", choices=sorted(PRESETS),
                    help="architecture preset (default: the one --init was built as, else lite); lite_xfeat: "
                    "lite on XFeat's CNN (the embedded student's; from a lite student: python -m "
@@ -97,7 +100,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     model = model_preset(args.model, args.init)
     return TrainConfig(role=args.role, model=model, out_dir=args.out, teacher_checkpoint=args.teacher,
                        init_checkpoint=args.init, freeze_batchnorm=args.freeze_bn,
-                       freeze_pretrained=args.freeze_pretrained,
+                       freeze_pretrained=args.freeze_pretrained, fine_only=args.fine_only,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
                        batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
                        height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,

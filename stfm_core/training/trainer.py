@@ -59,6 +59,10 @@ class TrainConfig:
     # lite_xfeat: XFeat's pretrained CNN stays as released (no gradient, BatchNorm in eval mode); a few
     # thousand synthetic pairs would only pull its MegaDepth features towards the renderer's look.
     freeze_pretrained: bool = False
+    # Fine level only: what decides the coarse matches (`STFMNet.coarse_modules`) stays the --init weights'
+    # (no gradient, BatchNorm in eval mode), so the matches found are exactly theirs and only their
+    # sub-pixel refinement (top-down branch, fine windows, fine transformer) is trained.
+    fine_only: bool = False
     use_mqd: bool = True
     use_attentive: bool = True
     batch_size: int = 4  # per process and per accumulation step
@@ -198,6 +202,10 @@ class Trainer:
                 device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def _frozen_modules(self) -> list[torch.nn.Module]:
+        if self.cfg.fine_only:
+            if not self.cfg.init_checkpoint:
+                raise InputError("--fine-only trains the refinement of an existing model's matches: give --init")
+            return self.net.coarse_modules()
         if not self.cfg.freeze_pretrained:
             return []
         if not isinstance(self.net.backbone, XFeatFPN):
@@ -297,7 +305,8 @@ class Trainer:
             with sync:
                 with self.autocast():
                     terms = self.engine(batch.to(self.device))
-                (terms.total / len(micro_batches)).backward()
+                if terms.total.requires_grad:  # not when --fine-only meets a batch without ground-truth matches
+                    (terms.total / len(micro_batches)).backward()
             for name, value in terms.as_floats().items():
                 logged[name] = logged.get(name, 0.0) + value / len(micro_batches)
         logged["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.grad_clip))
