@@ -25,6 +25,7 @@ from stfm_core import Matcher
 from stfm_core.data.sequence import StereoFrame, render_sequence
 from stfm_core.evaluation.trajectory import PoseAccuracy
 from stfm_core.geometry import se3_inverse
+from stfm_core.matcher import WEIGHTS_DIR
 from stfm_core.pose import UNOBSERVED_VARIANCE, magnitude_unknown
 from stfm_ros.bag_io import OUTPUT_BAG_VERSION, STORAGES, Topics, atomic_output, canonical_cdr
 from stfm_ros.bag_render import SAMPLE, START_S, camera_info_msg, write_frames
@@ -213,15 +214,21 @@ def test_humble_bag_without_message_definitions_reads_with_the_distro_typestore(
 # ------------------------------------------------------------------------- the live node agrees
 
 
-def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sqlite_bag, lite_checkpoint, tmp_path):
+@pytest.mark.skipif(not (WEIGHTS_DIR / "student_lite.pt").exists(), reason="embedded weights not trained yet")
+def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sqlite_bag, tmp_path):
+    """Every pair's matches and pose, from the node over DDS and from the replay, byte for byte. With the
+    embedded weights: an untrained model's few meaningless matches give a pose on one CPU and none on
+    another (its floating-point results differ with the CPU's kernels), and the comparison needs poses."""
     from stfm_ros.demo import compare_outputs, message_class, output_recorder, read_outputs
+
+    weights = WEIGHTS_DIR / "student_lite.pt"
 
     namespace = f"/stfm_replay_test_{os.getpid()}"
     remaps = [a for role, topic in (("image0", SAMPLE.image[0]), ("image1", SAMPLE.image[1]),
                                     ("camera_info0", SAMPLE.camera_info[0]), ("camera_info1", SAMPLE.camera_info[1]))
               for a in ("-r", f"{role}:={topic}")]
     node = spawn([sys.executable, "-m", "stfm_ros.matcher_node", "--ros-args", "-r", f"__ns:={namespace}", *remaps,
-                  "-p", f"weights:={lite_checkpoint}", "-p", "qos:=reliable", "-p", "diagnostics_period:=0.2",
+                  "-p", f"weights:={weights}", "-p", "qos:=reliable", "-p", "diagnostics_period:=0.2",
                   *(a for name, value in PARAMS.items() for a in ("-p", f"{name}:={value}"))],
                  env={**os.environ, "OMP_NUM_THREADS": "1"})
     recorder = output_recorder(rclpy_context, namespace)
@@ -252,7 +259,7 @@ def test_replay_equals_what_the_node_publishes_over_dds(spawn, rclpy_context, sq
     out = tmp_path / "replayed"
     replay(ReplayOptions(sqlite_bag, out, Topics(SAMPLE.image[0], SAMPLE.image[1], SAMPLE.camera_info[0],
                                                  SAMPLE.camera_info[1]),
-                         replay_config(weights=str(lite_checkpoint), overrides=PARAMS), progress=False))
+                         replay_config(weights=str(weights), overrides=PARAMS), progress=False))
     agreement = compare_outputs(node_outputs, read_outputs(out))
     assert agreement.agree, agreement.differences
     assert (agreement.compared, agreement.identical_matches, agreement.identical_poses) == (FRAMES, FRAMES, FRAMES)
