@@ -156,10 +156,8 @@ def test_fine_only_keeps_the_coarse_matches_and_trains_their_refinement(tmp_path
     trainer = Trainer(TrainConfig(out_dir=str(tmp_path / "fine"), max_steps=2, init_checkpoint=init, fine_only=True,
                                   seed=5, **unimodal))
     net = trainer.net
-    coarse = {f"{name}.{k}" for name, module in net.named_children() for k in module.state_dict()
-              if any(module is m for m in net.coarse_modules())}
-    coarse |= {f"backbone.{name}.{k}" for name, module in net.backbone.named_children()
-               for k in module.state_dict() if name not in net.backbone.TOP_DOWN}
+    coarse_tensors = {id(t) for module in net.coarse_modules() for t in module.state_dict(keep_vars=True).values()}
+    coarse = {k for k, t in net.state_dict(keep_vars=True).items() if id(t) in coarse_tensors}
     before = {k: v.clone() for k, v in net.state_dict().items()}
     pair = SeedDataset([(160, 120)], None)[3]
 
