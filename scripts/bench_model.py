@@ -6,7 +6,7 @@ Rows:
   * lite (the embedded student), `Matcher.match` (numpy in, pixels out) at 640x480, default threshold:
     pairs/s in fp32 and bf16 with the streamed coarse matching, and the dense coarse matching (the N x N
     dual-softmax matrix, the pre-issue-11 path) as the baseline; fp32 with the other thread count
-    (2 when auto gives 1);
+    (2 when auto gives 1); fp32 without the sub-pixel refinement (`refine` off: what it costs);
   * full (LoFTR size, grey, seeded random weights) vs kornia's LoFTR with the same weights at 640x480 and
     threshold 0 (every mutual nearest pair goes through the fine stage), interleaved against drift;
   * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
@@ -97,18 +97,20 @@ def bench_lite(repeats: int, threads: int) -> tuple[dict, Matcher, tuple[np.ndar
     student.resize_long_side = 640
     a, b = load_pair(640, 480)
 
-    def run(precision: str, dense: bool = False, n_threads: int = threads):
+    def run(precision: str, dense: bool = False, n_threads: int = threads, refine: str = "ncc"):
         def call():
             student.threads, student.precision = n_threads, precision  # Matcher.match applies both
+            student.refine = refine
             with dense_coarse(student) if dense else contextlib.nullcontext():
                 return student.match(a, b)
         return call
 
     other = 2 if resolve_threads(threads) == 1 else 1
     fns = {"fp32": run("fp32"), "bf16": run("bf16"), "fp32 dense (baseline)": run("fp32", True),
-           "bf16 dense (baseline)": run("bf16", True), f"fp32 {other} thread(s)": run("fp32", n_threads=other)}
+           "bf16 dense (baseline)": run("bf16", True), f"fp32 {other} thread(s)": run("fp32", n_threads=other),
+           "fp32 refine off": run("fp32", refine="off")}
     ms, out = interleaved(fns, repeats)
-    student.threads, student.precision = threads, "fp32"
+    student.threads, student.precision, student.refine = threads, "fp32", "ncc"
     print(f"lite student, Matcher.match, Middlebury pair 640x480, threshold {student.match_threshold}")
     for name in fns:
         print(f"  {name:24s} {ms[name]:8.1f} ms = {1000 / ms[name]:5.2f} pairs/s  {len(out[name]):6d} matches")

@@ -16,6 +16,7 @@ from .config import ModelConfig, preset
 from .errors import InputError, MissingWeightsError
 from .model import STFMNet
 from .preprocess import check_depth, check_image, normalise_images, prepare
+from .refine import refine_matches
 from .settings import MatchSettings, resolve_threads
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -26,7 +27,8 @@ EMBEDDED = {"student": "student_lite.pt", "teacher": "teacher_lite.pt"}
 class MatchResult:
     """Matches of one pair, in pixels of the images as given (x right, y down).
 
-    keypoints0 / keypoints1 (N, 2) float32: refined matches (image 0 at its coarse cell, image 1 refined);
+    keypoints0 / keypoints1 (N, 2) float32: refined matches (image 0 at its coarse cell, image 1 refined by
+    the fine level, then with the `refine` setting "ncc" by patch correlation, `stfm_core.refine`);
     confidence (N,) float32: dual-softmax score; coarse_keypoints0/1 (N, 2): coarse cell corners;
     fine_std (N,) float32: spread of the fine heatmap (window units, lower = sharper).
     """
@@ -62,7 +64,7 @@ class Matcher:
     training and benchmarks); `Matcher.from_pretrained()` loads the embedded student. `overrides`
     are config fields or match settings (`Matcher.from_pretrained(threads=1, precision="bf16")`).
     `settings` (a `stfm_core.settings.MatchSettings`: `match_threshold`, `window_size`, `border_rm`,
-    `max_matches`, `resize_long_side`, `max_pixels`, `precision`, `threads`) applies to the next
+    `max_matches`, `resize_long_side`, `max_pixels`, `precision`, `refine`, `threads`) applies to the next
     `match` call; each setting is also an attribute (`matcher.match_threshold = 0.3`), checked when it is set.
     `threads` is applied to torch's process-wide thread count at each `match` call (0 = auto, see
     `stfm_core.settings.resolve_threads`): a script that sets `torch.set_num_threads(n)` itself and
@@ -110,6 +112,7 @@ class Matcher:
     resize_long_side = _Setting()
     max_pixels = _Setting()
     precision = _Setting()
+    refine = _Setting()
     threads = _Setting()
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -164,8 +167,11 @@ class Matcher:
         def out(t: torch.Tensor) -> np.ndarray:
             return t[order].float().cpu().numpy().astype(np.float32)
 
-        return MatchResult(out(m.keypoints0 * s0), out(m.keypoints1 * s1), out(conf), out(m.keypoints0_c * s0),
-                           out(m.keypoints1_c * s1), out(m.expec_f[:, 2]))
+        kpts0, kpts1 = out(m.keypoints0 * s0), out(m.keypoints1 * s1)
+        if self.refine == "ncc":  # in the images as given: full resolution, also where the network saw less
+            kpts1, _ = refine_matches(image0, image1, kpts0, kpts1)
+        return MatchResult(kpts0, kpts1, out(conf), out(m.keypoints0_c * s0), out(m.keypoints1_c * s1),
+                           out(m.expec_f[:, 2]))
 
     def __repr__(self) -> str:
         return (f"Matcher(backbone={self.config.backbone}, in_channels={self.config.in_channels}, "

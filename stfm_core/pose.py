@@ -89,8 +89,8 @@ MIN_PIXEL_STD = 0.25
 # for Sampson residuals. Calibrated on held-out synthetic pairs at 640x480 with
 # scripts/eval_covariance.py --calibrate, for the embedded student (they are the matcher's
 # error, so they move with its weights: recalibrate after promoting new ones); never on the real sets.
-SYSTEMATIC_PIXEL_STD = 2.81
-SYSTEMATIC_SAMPSON_STD = 3.18
+SYSTEMATIC_PIXEL_STD = 1.87
+SYSTEMATIC_SAMPSON_STD = 2.58
 # Cells per side of the matches' extent over which the shared error is binned.
 SHARED_ERROR_CELLS = 40
 # A chi-square with 1 / 2 degrees of freedom has median 0.4549 / 2 ln 2: median(r^2) divided by

@@ -180,7 +180,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "odometry and keyframe_pose", choices=MODES, read_only=True),
     ParamSpec("weights", "", "checkpoint path; empty = the embedded weights for `mode`; or a matcher name of "
               f"stfm_core.matchers: {', '.join(RGB_MATCHER_NAMES)} (student and frontend modes; the "
-              "match_threshold..precision settings apply to the stfm models only). "
+              "match_threshold..refine settings apply to the stfm models only). "
               "A change reloads the model in the background; the old one keeps matching until then"),
     *MATCH_PARAMETERS,
     ParamSpec("ransac_threshold_px", 1.0, "student/teacher: RANSAC inlier threshold in pixels (essential "

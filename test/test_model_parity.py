@@ -96,8 +96,9 @@ def test_matches_kornia(tmp_path, in_channels: int, temp_bug_fix: bool) -> None:
     ckpt = tmp_path / "loftr_like.ckpt"
     torch.save({"epoch": 0, "state_dict": {f"matcher.{k}": v for k, v in ref.state_dict().items()}}, ckpt)
 
+    # refine off: kornia's LoFTR ends at the fine level, the correlation step after it is the project's own
     matcher = Matcher.from_pretrained(ckpt, temp_bug_fix=temp_bug_fix, resize_long_side=None,
-                                      match_threshold=THRESHOLD, border_rm=2)
+                                      match_threshold=THRESHOLD, border_rm=2, refine="off")
     assert matcher.config.in_channels == in_channels
 
     rgb0, rgb1, depth = textured_pair()

@@ -19,10 +19,11 @@ pytestmark = pytest.mark.filterwarnings(r"ignore:Matcher\(.*random weights")
 
 def test_defaults_are_the_documented_ones() -> None:
     assert DEFAULTS == MatchSettings(match_threshold=0.2, window_size=5, border_rm=2, max_matches=None,
-                                     resize_long_side=None, max_pixels=640 * 480, precision="fp32", threads=0)
+                                     resize_long_side=None, max_pixels=640 * 480, precision="fp32", refine="ncc",
+                                     threads=0)
     assert preset("lite").match == preset("full").match == DEFAULTS  # no preset has its own resolution
     assert list(SETTINGS) == ["match_threshold", "window_size", "border_rm", "max_matches", "resize_long_side",
-                              "max_pixels", "precision", "threads"]
+                              "max_pixels", "precision", "refine", "threads"]
     assert all(spec.doc for spec in SETTINGS.values())
 
 
@@ -36,6 +37,7 @@ def test_defaults_are_the_documented_ones() -> None:
     ("max_matches", 0, "or None: all"),
     ("resize_long_side", 40, "resize_long_side must be in 64..2048"),
     ("precision", "fp16", "one of fp32, bf16"),
+    ("refine", "lk", "one of ncc, off"),
     ("threads", -1, "threads must be in 0..256"),
     ("match_threshold", None, "cannot be None"),
     ("speed", 1, "unknown match setting"),

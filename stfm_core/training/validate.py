@@ -17,6 +17,7 @@ from .. import checkpoints
 from ..data.textures import photo_paths
 from ..errors import StfmError
 from ..model import STFMNet
+from ..settings import REFINEMENTS
 from .sequence_validation import SEQUENCE_FAMILIES, SEQUENCE_FRAMES, validate_sequences
 from .validation import PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
 
@@ -40,6 +41,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--texture-dir")
     parser.add_argument("--match-threshold", type=float,
                         help="theta_c for every checkpoint (default: each one's own setting)")
+    parser.add_argument("--refine", choices=REFINEMENTS,
+                        help="sub-pixel refinement for every checkpoint (default: each one's own setting)")
     parser.add_argument("--suite", action="store_true",
                         help="the promotion suite (every pair family at 640x480, streets and corridors also at "
                              "1008x304, then the clips through the front end) instead of --family / --size; the first "
@@ -63,7 +66,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         if name in (known for known, _ in networks):
             parser.error(f"--checkpoint name {name!r} is given twice")
         try:
-            overrides = {} if args.match_threshold is None else {"match_threshold": args.match_threshold}
+            overrides = {name: value for name, value in (("match_threshold", args.match_threshold),
+                                                         ("refine", args.refine)) if value is not None}
             loaded = checkpoints.load_checkpoint(path, **overrides)
             net = STFMNet(loaded.config)
             checkpoints.load_into(net, loaded.state_dict, path)

@@ -15,6 +15,7 @@ from ..data.sample import RGBDPair
 from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
 from ..model import STFMNet
 from ..preprocess import normalise_images
+from ..refine import refine_matches
 
 VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
 # The promotion suite: (family, width, height). Every pair family at 640x480, the resolution users run, and
@@ -44,7 +45,8 @@ def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[
 @torch.no_grad()
 def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
              device: torch.device, family: str = "rooms_v1", progress: Optional[str] = None) -> dict[str, float]:
-    """Match `count` held-out pairs with the network's default settings; AUC in percent. With
+    """Match `count` held-out pairs with the network's default settings (its `refine` setting included, as
+    `Matcher` applies it); AUC in percent. With
     `progress`, a progress bar of that name on stderr."""
     was_training = net.training
     net.eval()
@@ -58,7 +60,10 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
         x0 = normalise_images(tensor(pair.image0), net.config.in_channels, d0)
         x1 = normalise_images(tensor(pair.image1), net.config.in_channels, d1)
         m = net(x0, x1)
-        k0, k1 = m.keypoints0.cpu().numpy().astype(np.float64), m.keypoints1.cpu().numpy().astype(np.float64)
+        k0, k1 = m.keypoints0.cpu().numpy(), m.keypoints1.cpu().numpy()
+        if net.config.match.refine == "ncc":
+            k1, _ = refine_matches(pair.image0, pair.image1, k0, k1)
+        k0, k1 = k0.astype(np.float64), k1.astype(np.float64)
         counts.append(len(k0))
         dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
         precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
