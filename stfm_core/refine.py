@@ -107,7 +107,7 @@ def _correlation_peak(template: torch.Tensor, image1: torch.Tensor, centres: tor
     steps = torch.arange(-search, search + 1, dtype=torch.float32)
     shifts = torch.stack(torch.meshgrid(steps, steps, indexing="xy"), -1).reshape(-1, 2)  # row-major in y
     score = _zncc(template, _windows(image1, centres, affines, offsets, shifts)).reshape(n, side, side)
-    best = score.reshape(n, -1).argmax(1)
+    best = score.reshape(n, side * side).argmax(1)
     by, bx = best // side, best % side
     inside = (by > 0) & (by < side - 1) & (bx > 0) & (bx < side - 1)
     by, bx = by.clamp(1, side - 2), bx.clamp(1, side - 2)
@@ -155,14 +155,22 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     offsets = torch.stack(torch.meshgrid(steps, steps, indexing="xy"), -1).reshape(-1, 2)  # (P, 2)
     template = sample(g0, k0[:, None] + offsets)  # (N, P)
     idx = nearest_neighbours(k0, config.neighbours)
-    shift, inside, peak = _correlation_peak(template, g1, k1, local_affines(k0, k1, idx), offsets, config.search)
-    moved = inside & (peak >= config.min_zncc) & (template.std(1) >= config.min_std)
-    refined = torch.where(moved[:, None], k1 + shift, k1)
+    affines = local_affines(k0, k1, idx)
+    moved = template.std(1) >= config.min_std
+    # only textured patches are correlated (each match's result depends on its own rows alone)
+    textured = moved.nonzero().squeeze(1)
+    shift, inside, peak = _correlation_peak(template[textured], g1, k1[textured], affines[textured], offsets,
+                                            config.search)
+    moved[textured] = inside & (peak >= config.min_zncc)
+    refined = k1.clone()
+    refined[textured] = torch.where(moved[textured, None], k1[textured] + shift, k1[textured])
     # The quadratic's vertex is biased towards the sampling grid's whole pixels (by up to ~0.25 px when the
     # peak falls half-way): a second look sampled around the first estimate, where the peak now sits near
     # the centre sample, removes most of that; the neighbours' refined points give a better affine map too.
-    shift, centred, _ = _correlation_peak(template, g1, refined, local_affines(k0, refined, idx), offsets, 1)
-    refined = torch.where((moved & centred)[:, None], refined + shift, refined)
+    again = moved.nonzero().squeeze(1)
+    shift, centred, _ = _correlation_peak(template[again], g1, refined[again], local_affines(k0, refined, idx)[again],
+                                          offsets, 1)
+    refined[again] = torch.where(centred[:, None], refined[again] + shift, refined[again])
     return refined.numpy(), moved.numpy()
 
 
