@@ -49,14 +49,17 @@ def grey(image: np.ndarray, blur_sigma: float) -> torch.Tensor:
     return torch.from_numpy(g)
 
 
+def _grid_scale(image: torch.Tensor) -> torch.Tensor:
+    """(2,) factor from pixels (x, y; pixel centres at integers) to grid_sample's [-1, 1] (then minus 1)."""
+    h, w = image.shape
+    return torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)])
+
+
 def sample(image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Bilinear samples of image (H, W) at points (..., 2) in pixels (x, y; pixel centres at integers);
     outside the image reads 0 (such a patch then rarely correlates). Returns points.shape[:-1]."""
-    h, w = image.shape
-    shape = points.shape[:-1]
-    scale = points.new_tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)])
-    grid = (points * scale - 1).reshape(1, 1, -1, 2)
-    return F.grid_sample(image[None, None], grid, mode="bilinear", align_corners=True).reshape(shape)
+    grid = (points * _grid_scale(image) - 1).reshape(1, 1, -1, 2)
+    return F.grid_sample(image[None, None], grid, mode="bilinear", align_corners=True).reshape(points.shape[:-1])
 
 
 def nearest_neighbours(kpts0: torch.Tensor, neighbours: int) -> torch.Tensor:
@@ -66,8 +69,8 @@ def nearest_neighbours(kpts0: torch.Tensor, neighbours: int) -> torch.Tensor:
 
 
 def local_affines(kpts0: torch.Tensor, kpts1: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """(N, 2, 2) linear part A of the affine map q = A p + b least-squares fitted to each match's
-    neighbours idx (N, k) (`nearest_neighbours`). kpts0, kpts1: (N, 2)."""
+    """(M, 2, 2) linear part A of the affine map q = A p + b least-squares fitted to the neighbours
+    idx (M, k) of M of the matches (rows of `nearest_neighbours`). kpts0, kpts1: (N, 2)."""
     p = kpts0[idx] - kpts0[idx].mean(1, keepdim=True)
     q = kpts1[idx] - kpts1[idx].mean(1, keepdim=True)
     # A^T = (P^T P)^-1 P^T Q, a little ridge so that neighbours on a line (an edge) still give an answer
@@ -87,9 +90,8 @@ def _zncc(template: torch.Tensor, windows: torch.Tensor) -> torch.Tensor:
 def _windows(image1: torch.Tensor, centres: torch.Tensor, affines: torch.Tensor, offsets: torch.Tensor,
              shifts: torch.Tensor) -> torch.Tensor:
     """(N, D, P) samples of image1 at centres (N, 2) + shifts (D, 2) + affines (N, 2, 2) @ offsets (P, 2)."""
-    h, w = image1.shape
     # in grid_sample's normalised coordinates from the start: one pass over the (N, D, P, 2) grid
-    scale = centres.new_tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)])
+    scale = _grid_scale(image1)
     patch = (centres[:, None] + torch.einsum("nij,pj->npi", affines, offsets)) * scale - 1  # (N, P, 2)
     n, d, p = patch.shape[0], shifts.shape[0], patch.shape[1]
     grid = patch.new_empty(1, n, d * p, 2)  # written in place: a broadcast sum's own layout would need a copy
@@ -155,12 +157,11 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     offsets = torch.stack(torch.meshgrid(steps, steps, indexing="xy"), -1).reshape(-1, 2)  # (P, 2)
     template = sample(g0, k0[:, None] + offsets)  # (N, P)
     idx = nearest_neighbours(k0, config.neighbours)
-    affines = local_affines(k0, k1, idx)
     moved = template.std(1) >= config.min_std
     # only textured patches are correlated (each match's result depends on its own rows alone)
     textured = moved.nonzero().squeeze(1)
-    shift, inside, peak = _correlation_peak(template[textured], g1, k1[textured], affines[textured], offsets,
-                                            config.search)
+    shift, inside, peak = _correlation_peak(template[textured], g1, k1[textured],
+                                            local_affines(k0, k1, idx[textured]), offsets, config.search)
     moved[textured] = inside & (peak >= config.min_zncc)
     refined = k1.clone()
     refined[textured] = torch.where(moved[textured, None], k1[textured] + shift, k1[textured])
@@ -168,7 +169,7 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     # peak falls half-way): a second look sampled around the first estimate, where the peak now sits near
     # the centre sample, removes most of that; the neighbours' refined points give a better affine map too.
     again = moved.nonzero().squeeze(1)
-    shift, centred, _ = _correlation_peak(template[again], g1, refined[again], local_affines(k0, refined, idx)[again],
+    shift, centred, _ = _correlation_peak(template[again], g1, refined[again], local_affines(k0, refined, idx[again]),
                                           offsets, 1)
     refined[again] = torch.where(centred[:, None], refined[again] + shift, refined[again])
     return refined.numpy(), moved.numpy()
