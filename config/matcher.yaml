@@ -13,7 +13,7 @@
     resize_long_side: 0  # [0..2048], 0 = no long-side cap
     max_pixels: 307200  # [0..4194304], 0 = no pixel cap
     precision: fp32  # [fp32|bf16]
-    refine: ncc  # [ncc|off]
+    refine: ncc  # [ncc|corners|off]
     threads: 0  # [0..256], read-only
     ransac_threshold_px: 1.0  # [0.05..50]
     ransac_confidence: 0.99999  # [0.5..1]

@@ -6,7 +6,8 @@ Rows:
   * lite (the embedded student), `Matcher.match` (numpy in, pixels out) at 640x480, default threshold:
     pairs/s in fp32 and bf16 with the streamed coarse matching, and the dense coarse matching (the N x N
     dual-softmax matrix, the pre-issue-11 path) as the baseline; fp32 with the other thread count
-    (2 when auto gives 1); fp32 without the sub-pixel refinement (`refine` off: what it costs);
+    (2 when auto gives 1); fp32 without the sub-pixel refinement (`refine` off: what it costs) and with
+    `refine` corners;
   * full (LoFTR size, grey, seeded random weights) vs kornia's LoFTR with the same weights at 640x480 and
     threshold 0 (every mutual nearest pair goes through the fine stage), interleaved against drift;
   * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
@@ -108,7 +109,7 @@ def bench_lite(repeats: int, threads: int) -> tuple[dict, Matcher, tuple[np.ndar
     other = 2 if resolve_threads(threads) == 1 else 1
     fns = {"fp32": run("fp32"), "bf16": run("bf16"), "fp32 dense (baseline)": run("fp32", True),
            "bf16 dense (baseline)": run("bf16", True), f"fp32 {other} thread(s)": run("fp32", n_threads=other),
-           "fp32 refine off": run("fp32", refine="off")}
+           "fp32 refine off": run("fp32", refine="off"), "fp32 refine corners": run("fp32", refine="corners")}
     ms, out = interleaved(fns, repeats)
     student.threads, student.precision, student.refine = threads, "fp32", "ncc"
     print(f"lite student, Matcher.match, Middlebury pair 640x480, threshold {student.match_threshold}")

@@ -15,6 +15,7 @@ from . import checkpoints
 from .config import ModelConfig, preset
 from .errors import InputError, MissingWeightsError
 from .model import STFMNet
+from .model.network import COARSE_SCALE
 from .preprocess import check_depth, check_image, normalise_images, prepare
 from .refine import refine_matches
 from .settings import MatchSettings, resolve_threads
@@ -28,7 +29,8 @@ class MatchResult:
     """Matches of one pair, in pixels of the images as given (x right, y down).
 
     keypoints0 / keypoints1 (N, 2) float32: refined matches (image 0 at its coarse cell, image 1 refined by
-    the fine level, then with the `refine` setting "ncc" by patch correlation, `stfm_core.refine`);
+    the fine level, then with the `refine` setting "ncc" by patch correlation, `stfm_core.refine`; with
+    "corners" image 0's point moves to the strongest corner of its cell first, whole pixels);
     confidence (N,) float32: dual-softmax score; coarse_keypoints0/1 (N, 2): coarse cell corners;
     fine_std (N,) float32: spread of the fine heatmap (window units, lower = sharper).
     """
@@ -167,11 +169,16 @@ class Matcher:
         def out(t: torch.Tensor) -> np.ndarray:
             return t[order].float().cpu().numpy().astype(np.float32)
 
-        kpts0, kpts1 = out(m.keypoints0 * s0), out(m.keypoints1 * s1)
-        if self.refine == "ncc":  # in the images as given: full resolution, also where the network saw less
-            kpts1, _ = refine_matches(image0, image1, kpts0, kpts1)
-        return MatchResult(kpts0, kpts1, out(conf), out(m.keypoints0_c * s0), out(m.keypoints1_c * s1),
-                           out(m.expec_f[:, 2]))
+        result = MatchResult(out(m.keypoints0 * s0), out(m.keypoints1 * s1), out(conf), out(m.keypoints0_c * s0),
+                             out(m.keypoints1_c * s1), out(m.expec_f[:, 2]))
+        if self.refine == "off":
+            return result
+        # in the images as given: full resolution, also where the network saw less
+        half_cell = round(COARSE_SCALE / 2 * max(p0.scale)) if self.refine == "corners" else 0
+        refined = refine_matches(image0, image1, result.keypoints0, result.keypoints1, half_cell=half_cell)
+        kept = refined.kept
+        return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], result.confidence[kept],
+                           result.coarse_keypoints0[kept], result.coarse_keypoints1[kept], result.fine_std[kept])
 
     def __repr__(self) -> str:
         return (f"Matcher(backbone={self.config.backbone}, in_channels={self.config.in_channels}, "

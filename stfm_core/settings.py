@@ -22,7 +22,7 @@ from .errors import InputError
 
 SettingValue = Union[None, int, float, str]
 PRECISIONS = ("fp32", "bf16")
-REFINEMENTS = ("ncc", "off")
+REFINEMENTS = ("ncc", "corners", "off")
 # Cap of threads=0 (auto), a guess (only two cores were there to measure): the lite model's small
 # convolutions and matrices are unlikely to gain from many more threads.
 AUTO_THREADS_CAP = 4
@@ -77,7 +77,8 @@ class MatchSettings:
     refine: str = _setting(
         "ncc", "sub-pixel refinement of image 1's points at full image resolution after the fine level: ncc = patch "
         "correlation under the local affine map of the neighbouring matches, applied where its peak is clear "
-        "(stfm_core.refine); off = the fine level's points", choices=REFINEMENTS)
+        "(stfm_core.refine); corners = first move each textured keypoint 0 to the strongest corner in its coarse cell "
+        "(from image 0 alone), then ncc; off = the fine level's points", choices=REFINEMENTS)
     threads: int = _setting(0, "CPU threads of torch (0 = auto: one per core less one, 1..4; 1 on two cores, "
                             "where a second thread runs several times slower once another process is busy)",
                             low=0, high=256)

@@ -32,7 +32,7 @@ def test_recovers_a_known_affine_warp_from_a_pixel_off(rendered_pair) -> None:
     truth = kpts0 @ A[:, :2].T + A[:, 2]
     rng = np.random.default_rng(0)
     noisy = (truth + rng.uniform(-1.5, 1.5, truth.shape)).astype(np.float32)  # what the fine level leaves
-    refined, moved = refine_matches(image0, image1, kpts0, noisy)
+    _, refined, moved, _ = refine_matches(image0, image1, kpts0, noisy)
     before = np.linalg.norm(noisy - truth, axis=1)
     after = np.linalg.norm(refined - truth, axis=1)
     assert moved.mean() > 0.5, "most of a textured image correlates clearly"
@@ -41,13 +41,32 @@ def test_recovers_a_known_affine_warp_from_a_pixel_off(rendered_pair) -> None:
     assert np.array_equal(refined[~moved], noisy[~moved]), "matches that did not move keep their points"
 
 
+def test_corners_move_keypoint_0_by_image_0_alone_and_keep_the_warp(rendered_pair) -> None:
+    image0 = rendered_pair.image0
+    image1, A = _warp(image0, angle_deg=-8.0, scale=0.95, shift=(-0.42, 0.18))
+    kpts0 = _interior_grid(image0.shape[1], image0.shape[0])
+    truth = kpts0 @ A[:, :2].T + A[:, 2]
+    noisy = (truth + np.random.default_rng(1).uniform(-1.5, 1.5, truth.shape)).astype(np.float32)
+    corners0, refined, moved, kept = refine_matches(image0, image1, kpts0, noisy, half_cell=4)
+    shifted = np.abs(corners0 - kpts0).max(1)
+    assert shifted.max() <= 4 and (shifted > 0).mean() > 0.5, "textured grid points move within their cell"
+    assert np.array_equal(corners0, np.round(corners0)), "to whole pixels"
+    after = np.linalg.norm(refined - (corners0 @ A[:, :2].T + A[:, 2]), axis=1)
+    assert moved.mean() > 0.5 and np.median(after[moved]) < 0.3, "keypoint 1 follows keypoint 0 onto the corner"
+    # another image 1 (another frame against the same keyframe): keypoint 0 lands on the same pixels
+    other, B = _warp(image0, angle_deg=3.0, scale=1.05, shift=(1.3, -0.7))
+    again, _, _, _ = refine_matches(image0, other, kpts0, (kpts0 @ B[:, :2].T + B[:, 2]).astype(np.float32),
+                                 half_cell=4)
+    np.testing.assert_array_equal(again, corners0)
+
+
 def test_blind_to_gain_and_offset(rendered_pair) -> None:
     image0 = rendered_pair.image0
     warped, A = _warp(image0, angle_deg=0.0, scale=1.0, shift=(0.5, 0.25))
     image1 = np.clip(0.6 * warped.astype(np.float32) + 40, 0, 255).astype(np.uint8)  # another exposure
     kpts0 = _interior_grid(image0.shape[1], image0.shape[0])
     truth = kpts0 + np.float32([0.5, 0.25])
-    refined, moved = refine_matches(image0, image1, kpts0, np.round(truth))
+    _, refined, moved, _ = refine_matches(image0, image1, kpts0, np.round(truth))
     assert moved.mean() > 0.5
     assert np.median(np.linalg.norm(refined[moved] - truth[moved], axis=1)) < 0.25
 
@@ -55,11 +74,11 @@ def test_blind_to_gain_and_offset(rendered_pair) -> None:
 def test_nothing_to_correlate_moves_nothing() -> None:
     flat = np.full((120, 160, 3), 128, np.uint8)
     kpts = _interior_grid(160, 120, margin=20)
-    refined, moved = refine_matches(flat, flat, kpts, kpts + 1.0)
+    _, refined, moved, _ = refine_matches(flat, flat, kpts, kpts + 1.0)
     assert not moved.any()
     np.testing.assert_array_equal(refined, kpts + 1.0)
     two = kpts[:2]  # too few for a local affine map: unchanged
-    refined, moved = refine_matches(flat, flat, two, two + 0.5)
+    _, refined, moved, _ = refine_matches(flat, flat, two, two + 0.5)
     assert not moved.any() and np.array_equal(refined, two + 0.5)
 
 
@@ -81,3 +100,26 @@ def test_closer_to_the_true_epipolar_lines_on_a_rendered_pair(rendered_pair, emb
 
     # measured 0.0071 -> 0.0054 (normalised units) with the embedded student
     assert np.median(epipolar(refined)) < 0.85 * np.median(epipolar(fine))
+
+
+def test_corners_sharper_and_cleaner_on_a_rendered_pair(rendered_pair, embedded_student) -> None:
+    pair = rendered_pair
+    try:
+        embedded_student.refine = "ncc"
+        grid = embedded_student.match(pair.image0, pair.image1)
+        embedded_student.refine = "corners"
+        corners = embedded_student.match(pair.image0, pair.image1)
+    finally:  # the fixture is shared by the session
+        embedded_student.refine = "ncc"
+    assert 0.5 * len(grid) <= len(corners) < len(grid), "the matches that do not correlate are dropped"
+    # every keypoint 0 stays within half a coarse cell (4 px here) of its grid point
+    offset = np.abs(corners.keypoints0[:, None] - grid.keypoints0[None]).max(-1).min(1)
+    assert offset.max() <= 4.0
+
+    def epipolar(result) -> np.ndarray:
+        return symmetric_epipolar_distance(result.keypoints0.astype(np.float64), result.keypoints1.astype(np.float64),
+                                           pair.T_0to1, pair.K0, pair.K1)
+
+    # measured: median 1.7e-5 -> 4.6e-6, share under 5e-4 87 % -> 99 % with the embedded student
+    assert np.median(epipolar(corners)) < 0.5 * np.median(epipolar(grid))
+    assert np.mean(epipolar(corners) < 5e-4) > np.mean(epipolar(grid) < 5e-4) + 0.05

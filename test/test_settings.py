@@ -37,7 +37,7 @@ def test_defaults_are_the_documented_ones() -> None:
     ("max_matches", 0, "or None: all"),
     ("resize_long_side", 40, "resize_long_side must be in 64..2048"),
     ("precision", "fp16", "one of fp32, bf16"),
-    ("refine", "lk", "one of ncc, off"),
+    ("refine", "lk", "one of ncc, corners, off"),
     ("threads", -1, "threads must be in 0..256"),
     ("match_threshold", None, "cannot be None"),
     ("speed", 1, "unknown match setting"),

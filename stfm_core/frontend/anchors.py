@@ -1,7 +1,8 @@
 """Track identity on a keyframe: which keyframe keypoint is which persistent track.
 
-The stfm matcher returns image-0 keypoints on the coarse grid of image 0 (SIFT re-detects the
-same positions), so frames matched against one keyframe hit the same keyframe positions again:
+The stfm matcher returns image-0 keypoints on the coarse grid of image 0, or with `refine`
+"corners" at the corner of each cell that image 0 alone determines (SIFT re-detects the same
+positions), so frames matched against one keyframe hit the same keyframe positions again:
 within a keyframe, a track is a keyframe keypoint. When a frame becomes the keyframe, its tracks
 lie at refined positions between the new keyframe's grid points. The nearest grid keypoint within
 a radius claims such a carried track, once; from then on its matches observe the track, shifted
