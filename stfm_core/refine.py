@@ -223,7 +223,7 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     moved[textured] = inside & (peak >= config.min_zncc)
     refined = k1.clone()
     refined[textured] = torch.where(moved[textured, None], k1[textured] + shift, k1[textured])
-    # The quadratic's vertex is biased towards the sampling grid's whole pixels (by up to ~0.25 px when the
+    # The quadratic's vertex is biased towards the sampling lattice's whole steps (by up to ~0.25 px when the
     # peak falls half-way): a second look sampled around the first estimate, where the peak now sits near
     # the centre sample, removes most of that; the neighbours' refined points give a better affine map too.
     again = moved.nonzero().squeeze(1)
