@@ -15,9 +15,8 @@ from . import checkpoints
 from .config import ModelConfig, preset
 from .errors import InputError, MissingWeightsError
 from .model import STFMNet
-from .model.network import COARSE_SCALE
 from .preprocess import check_depth, check_image, normalise_images, prepare
-from .refine import refine_matches
+from .refine import apply_refine
 from .settings import MatchSettings, resolve_threads
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -169,16 +168,12 @@ class Matcher:
         def out(t: torch.Tensor) -> np.ndarray:
             return t[order].float().cpu().numpy().astype(np.float32)
 
-        result = MatchResult(out(m.keypoints0 * s0), out(m.keypoints1 * s1), out(conf), out(m.keypoints0_c * s0),
-                             out(m.keypoints1_c * s1), out(m.expec_f[:, 2]))
-        if self.refine == "off":
-            return result
         # in the images as given: full resolution, also where the network saw less
-        half_cell = round(COARSE_SCALE / 2 * max(p0.scale)) if self.refine == "corners" else 0
-        refined = refine_matches(image0, image1, result.keypoints0, result.keypoints1, half_cell=half_cell)
+        refined = apply_refine(self.refine, image0, image1, out(m.keypoints0 * s0), out(m.keypoints1 * s1),
+                               max(p0.scale))
         kept = refined.kept
-        return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], result.confidence[kept],
-                           result.coarse_keypoints0[kept], result.coarse_keypoints1[kept], result.fine_std[kept])
+        return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], out(conf)[kept],
+                           out(m.keypoints0_c * s0)[kept], out(m.keypoints1_c * s1)[kept], out(m.expec_f[:, 2])[kept])
 
     def __repr__(self) -> str:
         return (f"Matcher(backbone={self.config.backbone}, in_channels={self.config.in_channels}, "

@@ -32,6 +32,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .model.network import COARSE_SCALE
+
 
 @dataclass(frozen=True)
 class RefineConfig:
@@ -205,10 +207,11 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     template = sample(g0, k0[:, None] + offsets)  # (N, P)
     idx = nearest_neighbours(k0, config.neighbours)
     moved = template.std(1) >= config.min_std
+    # only textured patches are correlated (each match's result depends on its own rows alone)
+    textured = moved.nonzero().squeeze(1)
     if half_cell > 0:
         # a corner pins the correlation peak down in both directions, a grid point often lies on an edge
         # or in a gentle gradient; whether a keypoint moves depends on image 0 alone (track identity)
-        textured = moved.nonzero().squeeze(1)
         corners = corner_keypoints(g0, k0[textured], half_cell)
         affines = local_affines(k0, k1, idx[textured])
         k1 = k1.clone()
@@ -216,8 +219,6 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
         k0 = k0.clone()
         k0[textured] = corners
         template[textured] = sample(g0, corners[:, None] + offsets)
-    # only textured patches are correlated (each match's result depends on its own rows alone)
-    textured = moved.nonzero().squeeze(1)
     shift, inside, peak = _correlation_peak(template[textured], g1, k1[textured],
                                             local_affines(k0, k1, idx[textured]), config.radius, config.search)
     moved[textured] = inside & (peak >= config.min_zncc)
@@ -238,4 +239,19 @@ def refine_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kp
     return RefinedMatches(k0.numpy(), refined.numpy(), moved.numpy(), kept.numpy())
 
 
-__all__ = ["RefineConfig", "RefinedMatches", "corner_keypoints", "refine_matches"]
+
+def apply_refine(refine: str, image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
+                 pixels_per_network_px: float = 1.0) -> RefinedMatches:
+    """The `refine` match setting ("ncc", "corners" or "off") on matches in the images as given:
+    the one place that says what each value does, for `Matcher` and the validation alike.
+    pixels_per_network_px: image 0's pixels per pixel of the network's input (its coarse cell is
+    COARSE_SCALE of those); "off" returns the matches as they are."""
+    if refine == "off":
+        n = kpts0.shape[0]
+        return RefinedMatches(kpts0.astype(np.float32), kpts1.astype(np.float32), np.zeros(n, dtype=bool),
+                              np.ones(n, dtype=bool))
+    half_cell = round(COARSE_SCALE / 2 * pixels_per_network_px) if refine == "corners" else 0
+    return refine_matches(image0, image1, kpts0, kpts1, half_cell=half_cell)
+
+
+__all__ = ["RefineConfig", "RefinedMatches", "apply_refine", "corner_keypoints", "refine_matches"]

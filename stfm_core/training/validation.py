@@ -14,9 +14,8 @@ from tqdm import tqdm
 from ..data.sample import RGBDPair
 from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
 from ..model import STFMNet
-from ..model.network import COARSE_SCALE
 from ..preprocess import normalise_images
-from ..refine import refine_matches
+from ..refine import apply_refine
 
 VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
 # The promotion suite: (family, width, height). Every pair family at 640x480, the resolution users run, and
@@ -61,12 +60,10 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
         x0 = normalise_images(tensor(pair.image0), net.config.in_channels, d0)
         x1 = normalise_images(tensor(pair.image1), net.config.in_channels, d1)
         m = net(x0, x1)
-        k0, k1 = m.keypoints0.cpu().numpy(), m.keypoints1.cpu().numpy()
-        if net.config.match.refine != "off":
-            half_cell = COARSE_SCALE // 2 if net.config.match.refine == "corners" else 0
-            refined = refine_matches(pair.image0, pair.image1, k0, k1, half_cell=half_cell)
-            k0, k1 = refined.keypoints0[refined.kept], refined.keypoints1[refined.kept]
-        k0, k1 = k0.astype(np.float64), k1.astype(np.float64)
+        refined = apply_refine(net.config.match.refine, pair.image0, pair.image1, m.keypoints0.cpu().numpy(),
+                               m.keypoints1.cpu().numpy())
+        k0 = refined.keypoints0[refined.kept].astype(np.float64)
+        k1 = refined.keypoints1[refined.kept].astype(np.float64)
         counts.append(len(k0))
         dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
         precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
