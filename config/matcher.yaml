@@ -14,6 +14,7 @@
     max_pixels: 307200  # [0..4194304], 0 = no pixel cap
     precision: fp32  # [fp32|bf16]
     refine: ncc  # [ncc|corners|off]
+    search_below: 0.1  # [0..1]
     threads: 0  # [0..256], read-only
     ransac_threshold_px: 1.0  # [0.05..50]
     ransac_confidence: 0.99999  # [0.5..1]

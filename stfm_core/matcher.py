@@ -11,12 +11,14 @@ from typing import Any, Optional, Union
 import numpy as np
 import torch
 
-from . import checkpoints
+from . import checkpoints, search
 from .config import ModelConfig, preset
 from .errors import InputError, MissingWeightsError
 from .model import STFMNet
-from .preprocess import check_depth, check_image, normalise_images, prepare
+from .model.network import COARSE_SCALE
+from .preprocess import check_depth, check_image, network_size, normalise_images, prepare
 from .refine import apply_refine
+from .search import SEARCH_MARGIN, SEARCH_RESOLUTION, Hypothesis, View, consistent_matches, make_view, search_size
 from .settings import MatchSettings, resolve_threads
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -40,6 +42,9 @@ class MatchResult:
     coarse_keypoints0: np.ndarray
     coarse_keypoints1: np.ndarray
     fine_std: np.ndarray
+    # the view of the rotation / scale search the matches were found in (`stfm_core.search`); None: the
+    # images as given (always, with search_below 0)
+    searched: Optional[Hypothesis] = None
 
     def __len__(self) -> int:
         return int(self.keypoints0.shape[0])
@@ -65,8 +70,9 @@ class Matcher:
     training and benchmarks); `Matcher.from_pretrained()` loads the embedded student. `overrides`
     are config fields or match settings (`Matcher.from_pretrained(threads=1, precision="bf16")`).
     `settings` (a `stfm_core.settings.MatchSettings`: `match_threshold`, `window_size`, `border_rm`,
-    `max_matches`, `resize_long_side`, `max_pixels`, `precision`, `refine`, `threads`) applies to the next
-    `match` call; each setting is also an attribute (`matcher.match_threshold = 0.3`), checked when it is set.
+    `max_matches`, `resize_long_side`, `max_pixels`, `precision`, `refine`, `search_below`, `threads`)
+    applies to the next `match` call; each setting is also an attribute (`matcher.match_threshold = 0.3`),
+    checked when it is set.
     `threads` is applied to torch's process-wide thread count at each `match` call (0 = auto, see
     `stfm_core.settings.resolve_threads`): a script that sets `torch.set_num_threads(n)` itself and
     wants it kept passes `threads=n`.
@@ -114,6 +120,7 @@ class Matcher:
     max_pixels = _Setting()
     precision = _Setting()
     refine = _Setting()
+    search_below = _Setting()
     threads = _Setting()
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -145,8 +152,63 @@ class Matcher:
         threads = resolve_threads(self.threads)
         if torch.get_num_threads() != threads:  # process-wide: torch has no per-call setting
             torch.set_num_threads(threads)
-        p0 = prepare(image0, depth0, self.resize_long_side, self.device, max_pixels=self.max_pixels)
-        p1 = prepare(image1, depth1, self.resize_long_side, self.device, max_pixels=self.max_pixels)
+        sizes = [network_size(image.shape[1], image.shape[0], self.resize_long_side, self.max_pixels)[:2]
+                 for image in (image0, image1)]
+        views = (make_view(image0, sizes[0], depth=depth0), make_view(image1, sizes[1], depth=depth1))
+        found = self._network_matches(*views)
+        if self.search_below > 0.0:
+            found = self._search(found, image0, image1, depth0, depth1, sizes)
+        refined = apply_refine(self.refine, image0, image1, found.keypoints0, found.keypoints1,
+                               max(image0.shape[1] / sizes[0][0], image0.shape[0] / sizes[0][1]))
+        kept = refined.kept
+        return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], found.confidence[kept],
+                           found.coarse_keypoints0[kept], found.coarse_keypoints1[kept], found.fine_std[kept],
+                           found.searched)
+
+    def _search(self, first: MatchResult, image0: np.ndarray, image1: np.ndarray,
+                depth0: Optional[np.ndarray], depth1: Optional[np.ndarray],
+                sizes: list[tuple[int, int]]) -> MatchResult:
+        """The rotation and scale search of `stfm_core.search` after the first pass (`first`, at the working
+        `sizes`) if that has fewer consistent matches than `search_below` of image 0's coarse cells:
+        the hypotheses (in two stages, `search.FIRST_STAGE` and `search.second_stage`) at SEARCH_RESOLUTION
+        of the working sizes, then the most consistent one at the working sizes, returned if it has more
+        than SEARCH_MARGIN times the consistent matches of `first`."""
+        # one pixel of the working resolution (of SEARCH_RESOLUTION's, in the low-resolution passes) for every
+        # pass: a shrunk view's coarser pixels would otherwise admit more scattered matches as consistent
+        pixel = max(image0.shape[1] / sizes[0][0], image1.shape[1] / sizes[1][0])
+
+        def consistent(result: MatchResult, resolution: float) -> int:
+            return consistent_matches(result.keypoints0, result.keypoints1, pixel / resolution)
+
+        score = consistent(first, 1.0)
+        if score >= self.search_below * sizes[0][0] * sizes[0][1] / COARSE_SCALE**2:
+            return first
+
+        def views_of(hypothesis: Hypothesis, resolution: float) -> tuple[View, View]:
+            shrink0, shrink1 = hypothesis.scales()
+            return (make_view(image0, search_size(sizes[0], shrink0 * resolution), depth=depth0),
+                    make_view(image1, search_size(sizes[1], shrink1 * resolution), hypothesis.turn_deg, depth1))
+
+        def best_of(hypotheses: tuple[Hypothesis, ...]) -> tuple[int, Hypothesis]:
+            scores = [consistent(self._network_matches(*views_of(h, SEARCH_RESOLUTION)), SEARCH_RESOLUTION)
+                      for h in hypotheses]
+            return max(zip(scores, hypotheses), key=lambda scored: scored[0])  # ties: the first
+
+        best = best_of(search.FIRST_STAGE)
+        then = search.second_stage(best[1])
+        if then:
+            best = max(best, best_of(then), key=lambda scored: scored[0])
+        found = self._network_matches(*views_of(best[1], 1.0))
+        if consistent(found, 1.0) <= SEARCH_MARGIN * score:
+            return first
+        found.searched = best[1]
+        return found
+
+    def _network_matches(self, view0: View, view1: View) -> MatchResult:
+        """The network's matches between two views as they are (strongest first, at most max_matches), in
+        pixels of the images as given; `refine` not applied."""
+        p0 = prepare(view0.image, view0.depth, None, self.device)
+        p1 = prepare(view1.image, view1.depth, None, self.device)
         mask0, mask1 = p0.mask, p1.mask
         if (mask0 is None) != (mask1 is None):  # masks come in pairs
             mask0 = mask0 if mask0 is not None else torch.ones_like(p0.rgb[:, 0], dtype=torch.bool)
@@ -158,22 +220,16 @@ class Matcher:
         with torch.inference_mode(), autocast:
             m = self.model(x0, x1, mask0, mask1, match_threshold=self.match_threshold, border_rm=self.border_rm,
                            window_size=self.window_size)
-        conf = m.confidence
-        order = torch.argsort(conf, descending=True)
+        order = torch.argsort(m.confidence, descending=True)
         if self.max_matches is not None:
             order = order[: self.max_matches]
-        s0 = torch.tensor(p0.scale, device=conf.device)
-        s1 = torch.tensor(p1.scale, device=conf.device)
 
         def out(t: torch.Tensor) -> np.ndarray:
             return t[order].float().cpu().numpy().astype(np.float32)
 
-        # in the images as given: full resolution, also where the network saw less
-        refined = apply_refine(self.refine, image0, image1, out(m.keypoints0 * s0), out(m.keypoints1 * s1),
-                               max(p0.scale))
-        kept = refined.kept
-        return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], out(conf)[kept],
-                           out(m.keypoints0_c * s0)[kept], out(m.keypoints1_c * s1)[kept], out(m.expec_f[:, 2])[kept])
+        return MatchResult(view0.to_image(out(m.keypoints0)), view1.to_image(out(m.keypoints1)), out(m.confidence),
+                           view0.to_image(out(m.keypoints0_c)), view1.to_image(out(m.keypoints1_c)),
+                           out(m.expec_f[:, 2]))
 
     def __repr__(self) -> str:
         return (f"Matcher(backbone={self.config.backbone}, in_channels={self.config.in_channels}, "

@@ -79,6 +79,11 @@ class MatchSettings:
         "correlation under the local affine map of the neighbouring matches, applied where its peak is clear "
         "(stfm_core.refine); corners = first move each textured keypoint 0 to the strongest corner in its coarse cell "
         "(from image 0 alone), then ncc; off = the fine level's points", choices=REFINEMENTS)
+    search_below: float = _setting(
+        0.1, "rotation and scale search: a pair whose matches agree on one epipolar geometry for fewer than this share "
+        "of image 0's coarse cells is tried again with image 1 turned by multiples of 45 degrees and either image at "
+        "half size, and a view with more than twice the consistent matches replaces it (stfm_core.search; about four "
+        "times the work on such a pair); 0 = never (a bounded time per pair)", low=0.0, high=1.0)
     threads: int = _setting(0, "CPU threads of torch (0 = auto: one per core less one, 1..4; 1 on two cores, "
                             "where a second thread runs several times slower once another process is busy)",
                             low=0, high=256)

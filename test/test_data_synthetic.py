@@ -355,13 +355,16 @@ def _photo_dir(tmp_path: Path) -> Path:
     return tmp_path
 
 
-def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind, roll_above, scale_below, scale_above",
+                         [("wide", 15, 0.75, 1.35), ("turned", 90, 0.6, 1.7)])
+def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(
+        tmp_path: Path, kind: str, roll_above: float, scale_below: float, scale_above: float) -> None:
     from stfm_core.data.photo_planes import PhotoPlanes
     planes = PhotoPlanes(_photo_dir(tmp_path), size=(160, 120), photometric=False)
     rolls, scales = [], []
     for seed in range(8):
-        pair = planes.render_pair(seed, wide=True)
-        H0, H1 = planes.homographies(seed, wide=True)
+        pair = planes.render_pair(seed, kind)
+        H0, H1 = planes.homographies(seed, kind)
         H_0to1 = H1 @ np.linalg.inv(H0)
         ys, xs = np.nonzero(pair.depth0 > 0)
         z = pair.depth0[ys, xs].astype(np.float64)
@@ -371,8 +374,10 @@ def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(tmp_pa
         by_depth = p1[:, :2] / p1[:, 2:]
         h = np.stack([xs, ys, np.ones_like(xs)], axis=1) @ H_0to1.T
         by_homography = h[:, :2] / h[:, 2:]
-        # depth is float32: metres to ~1e-7 relative, a few 1e-5 px after the warp
-        assert np.abs(by_depth - by_homography).max() < 1e-3, pair.name
+        # depth is float32: metres to ~1e-7 relative, a few 1e-5 px after the warp (for the points that
+        # land in image 1: one that projects near view 1's horizon loses that relative precision far outside)
+        inside = (p1[:, 2] > 0) & np.all((by_depth > -1) & (by_depth < [160, 120]), axis=1)
+        assert inside.sum() > 200 and np.abs(by_depth - by_homography)[inside].max() < 1e-3, pair.name
         warp = _pair_reprojection(pair)
         assert len(warp.rel_error) > 200 and np.median(np.abs(warp.rel_error)) < 1e-4
         difference = np.abs(warp.colour0 - warp.colour1).mean(axis=1)
@@ -382,8 +387,8 @@ def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(tmp_pa
         rolls.append(np.rad2deg(np.arctan2(R[1, 0], R[0, 0])))  # rotation about the optical axis
         depth_ratio = np.median(pair.depth0[pair.depth0 > 0]) / np.median(pair.depth1[pair.depth1 > 0])
         scales.append(depth_ratio)
-    assert max(np.abs(rolls)) > 15, "in-plane rotations up to 30 degrees"
-    assert min(scales) < 0.75 and max(scales) > 1.35, "scale changes towards 0.5x and 2x"
+    assert max(np.abs(rolls)) > roll_above, "in-plane rotations: up to 30 degrees (wide), any (turned)"
+    assert min(scales) < scale_below and max(scales) > scale_above, "scale changes: 0.5-2x (wide), 1/3-3x (turned)"
 
 
 def test_street_pairs_move_forward_with_exact_depth_to_80_m() -> None:

@@ -673,3 +673,33 @@ def test_pnp_inlier_without_its_own_depth_gives_a_finite_covariance() -> None:
     assert motion is not None and motion.translation_observed
     assert np.all(np.isfinite(motion.covariance)) and np.all(np.isfinite(motion.sensitivity))
     np.testing.assert_allclose(motion.T_0to1, T, atol=1e-3)
+
+
+def test_too_few_depths_for_pnp_still_give_a_scaled_pose_and_a_new_keyframe() -> None:
+    """A keyframe with depth on only 8 of its 200 matched points (fewer than min_pnp_points, as when its
+    tracks run out): the two-view pose is scaled by those 8 depths instead of falling back to rotation
+    only, asks for a keyframe switch, and the spread of its baseline length over 100 draws (pixel noise
+    0.3 px, 3 % depth noise) matches the predicted standard deviation within a factor 1.5."""
+    rng = np.random.default_rng(5)
+    points0 = _scene(rng, 200)
+    T = _pose([0.0, 0.03, 0.0], [0.25, 0.0, 0.1])
+    config = FrontEndConfig()
+    lengths, predicted = [], []
+    for _ in range(100):
+        kpts0 = project(points0, K_VGA) + rng.normal(0, 0.3, (200, 2))
+        kpts1 = project(points0 @ T[:3, :3].T + T[:3, 3], K_VGA) + rng.normal(0, 0.3, (200, 2))
+        depth0 = np.full(200, np.nan)
+        depth0[:8] = points0[:8, 2] * (1 + rng.normal(0, 0.03, 8))
+        assert 8 < config.min_pnp_points
+        motion = estimate_motion(kpts0, kpts1, depth0, K_VGA, K_VGA, (480, 640), True, config)
+        assert motion is not None and motion.status is TrackingStatus.VALID
+        assert motion.translation_observed and motion.needs_keyframe
+        assert rotation_angle_deg(motion.T_0to1[:3, :3].T @ T[:3, :3]) < 0.5
+        t_kc = se3_inverse(motion.T_0to1)[:3, 3]
+        direction = t_kc / np.linalg.norm(t_kc)
+        lengths.append(np.linalg.norm(t_kc))
+        predicted.append(np.sqrt(direction @ motion.covariance[:3, :3] @ direction))
+    truth = np.linalg.norm(se3_inverse(T)[:3, 3])
+    assert abs(np.median(lengths) / truth - 1) < 0.03
+    ratio = np.std(lengths) / np.sqrt(np.mean(np.square(predicted)))
+    assert 1 / 1.5 < ratio < 1.5, f"empirical / predicted sigma {ratio:.2f} (measured 1.29)"

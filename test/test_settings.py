@@ -20,10 +20,10 @@ pytestmark = pytest.mark.filterwarnings(r"ignore:Matcher\(.*random weights")
 def test_defaults_are_the_documented_ones() -> None:
     assert DEFAULTS == MatchSettings(match_threshold=0.2, window_size=5, border_rm=2, max_matches=None,
                                      resize_long_side=None, max_pixels=640 * 480, precision="fp32", refine="ncc",
-                                     threads=0)
+                                     search_below=0.1, threads=0)
     assert preset("lite").match == preset("full").match == DEFAULTS  # no preset has its own resolution
     assert list(SETTINGS) == ["match_threshold", "window_size", "border_rm", "max_matches", "resize_long_side",
-                              "max_pixels", "precision", "refine", "threads"]
+                              "max_pixels", "precision", "refine", "search_below", "threads"]
     assert all(spec.doc for spec in SETTINGS.values())
 
 
@@ -38,6 +38,7 @@ def test_defaults_are_the_documented_ones() -> None:
     ("resize_long_side", 40, "resize_long_side must be in 64..2048"),
     ("precision", "fp16", "one of fp32, bf16"),
     ("refine", "lk", "one of ncc, corners, off"),
+    ("search_below", 1.5, "search_below must be in 0..1"),
     ("threads", -1, "threads must be in 0..256"),
     ("match_threshold", None, "cannot be None"),
     ("speed", 1, "unknown match setting"),

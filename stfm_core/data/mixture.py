@@ -95,8 +95,8 @@ class TrainingMixture:
 
     def render_family(self, family: str, seed: int) -> RGBDPair:
         """The pair of `seed` from one family, with the appearance changes of mix v2."""
-        if family == "photo_planes_wide":
-            pair = self._generator(family).render_pair(seed, wide=True)
+        if family in ("photo_planes_wide", "photo_planes_turned"):
+            pair = self._generator(family).render_pair(seed, family.removeprefix("photo_planes_"))
         else:
             pair = self._generator(family).render_pair(seed)
         if family in ("rooms_v1", "photo_planes_v1"):  # the v1 distribution: no appearance changes

@@ -9,6 +9,7 @@ evaluation sets.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -39,6 +40,20 @@ def _photo_to_image(K: np.ndarray, R: np.ndarray, t: np.ndarray, m_per_px: float
     return K @ np.column_stack([R[:, 0] * m_per_px, R[:, 1] * m_per_px, t])
 
 
+@dataclass(frozen=True)
+class WideRanges:
+    """Ranges of a wide pair: apparent scale ratio (log-uniform in [1/max_scale, max_scale]) and relative
+    in-plane rotation (uniform in +-max_roll_deg) between the views."""
+
+    max_scale: float
+    max_roll_deg: float
+
+
+# wide: training data mix v2 (and its validation family); turned: validation only, the rotations and
+# zooms beyond training that a rotation / scale search (stfm_core.search) is for
+KINDS = {"wide": WideRanges(2.0, 30.0), "turned": WideRanges(3.0, 180.0)}
+
+
 class PhotoPlanes:
     """Pairs of views of a photo on the world plane z = 0 (photo spanning `plane_width_m`)."""
 
@@ -59,10 +74,11 @@ class PhotoPlanes:
                 img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
             self.photos.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
 
-    def render_pair(self, seed: int, wide: bool = False) -> RGBDPair:
-        """The pair of this seed. wide: the hard family (scale change 0.5-2x, relative in-plane rotation up
-        to 30 degrees, tilts up to 70 degrees) instead of the mild one (similar distances, tilt <= 45)."""
-        photo, K, poses, m_per_px = self._cameras(seed, wide)
+    def render_pair(self, seed: int, kind: str = "mild") -> RGBDPair:
+        """The pair of this seed. kind "wide": the hard family (scale change 0.5-2x, relative in-plane
+        rotation up to 30 degrees, tilts up to 70 degrees); "turned": the same with scale 1/3-3x and any
+        rotation; "mild": similar distances, tilt <= 45."""
+        photo, K, poses, m_per_px = self._cameras(seed, kind)
         rng = np.random.default_rng([seed, 1])  # photometric draws, apart from the geometry's
         w, h = self.size
         views = []
@@ -83,16 +99,16 @@ class PhotoPlanes:
         if self.photometric:
             img0, img1 = self._photometric(img0, rng), self._photometric(img1, rng)
         return RGBDPair(img0, img1, d0, d1, K.copy(), K.copy(), T1 @ np.linalg.inv(T0),
-                        name=f"photo-plane{'-wide' if wide else ''}-{seed}")
+                        name=f"photo-plane{'' if kind == 'mild' else '-' + kind}-{seed}")
 
-    def homographies(self, seed: int, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(3, 3) photo-pixel -> image-pixel homographies of both views of render_pair(seed, wide)."""
-        _, K, poses, m_per_px = self._cameras(seed, wide)
+    def homographies(self, seed: int, kind: str = "mild") -> tuple[np.ndarray, np.ndarray]:
+        """(3, 3) photo-pixel -> image-pixel homographies of both views of render_pair(seed, kind)."""
+        _, K, poses, m_per_px = self._cameras(seed, kind)
         H0, H1 = (_photo_to_image(K, R, t, m_per_px) for R, t in poses)
         return H0, H1
 
     def _cameras(self, seed: int,
-                 wide: bool) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], float]:
+                 kind: str) -> tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], float]:
         """The photo (possibly mirrored), K, the world->camera (R, t) of both views and the plane's metres
         per photo pixel, for one seed."""
         rng = np.random.default_rng(seed)
@@ -117,15 +133,18 @@ class PhotoPlanes:
         def target() -> np.ndarray:
             return centre + np.array([*rng.uniform(-0.3, 0.3, 2) * plane_w, 0.0])
 
-        if wide:
+        if kind != "mild":
+            ranges = KINDS[kind]
             d0, roll0, azim0 = rng.uniform(1.2, 3.5), rng.uniform(-15, 15), rng.uniform(0, 2 * np.pi)
-            scale = np.exp(rng.uniform(np.log(0.5), np.log(2.0)))  # apparent size ratio d0 / d1
+            # apparent size ratio d0 / d1
+            scale = np.exp(rng.uniform(-np.log(ranges.max_scale), np.log(ranges.max_scale)))
             tilts = rng.uniform(0, 50, 2)
             tilts[int(rng.integers(2))] = rng.uniform(40, 70) if rng.random() < 0.5 else tilts[0]
             p0 = target()
             p1 = p0 + np.array([*rng.normal(0, 0.08, 2) * plane_w, 0.0])
             first = camera(d0, tilts[0], azim0, p0, roll0)
-            second = camera(d0 / scale, tilts[1], azim0 + rng.normal(0, 0.7), p1, roll0 + rng.uniform(-30, 30))
+            second = camera(d0 / scale, tilts[1], azim0 + rng.normal(0, 0.7), p1,
+                            roll0 + rng.uniform(-ranges.max_roll_deg, ranges.max_roll_deg))
             return photo, K, [first, second], m_per_px
 
         def mild() -> tuple[np.ndarray, np.ndarray]:

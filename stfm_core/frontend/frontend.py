@@ -344,8 +344,10 @@ class FrontEnd:
         cfg = self._pair_config(keyframe, frame)
         if not motion.translation_observed or motion.status not in (TrackingStatus.VALID, TrackingStatus.FEW_MATCHES):
             return False
-        if not keyframe.has_depth:
-            return True  # the first baseline of a scale-free segment: triangulate its tracks now
+        if not keyframe.has_depth or motion.needs_keyframe:
+            # the first baseline of a scale-free segment, or a keyframe whose depth-backed points ran out:
+            # triangulate the tracks now
+            return True
         n = motion.num_inliers
         return (n < cfg.keyframe_min_inliers or n < cfg.keyframe_min_overlap * keyframe.best_inliers
                 or motion.parallax_px > cfg.keyframe_max_parallax_px)

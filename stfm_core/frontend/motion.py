@@ -38,6 +38,9 @@ __all__ = ["MotionEstimate", "estimate_motion", "covariance_in_parent_axes", "pu
            "project", "triangulate", "transfer_offsets", "fit_rotation", "rotation_parallax"]
 
 MAX_ROTATION_DISAGREEMENT_DEG = 5.0
+# Depth-backed inliers needed to scale a two-view pose on a keyframe with depth (fewer than PnP needs:
+# a scale is one number, its median robust with a handful)
+MIN_SCALE_POINTS = 5
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,9 @@ class MotionEstimate:
     parallax_px: float
     pixel_std: float
     sensitivity: Optional[np.ndarray] = None
+    # the keyframe's depth-backed matches no longer support PnP (a two-view pose scaled by the few left):
+    # the frame must become the keyframe, or every later frame would end the same way
+    needs_keyframe: bool = False
 
     @property
     def num_inliers(self) -> int:
@@ -207,8 +213,10 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
       the reprojection one plus what the depth errors add (`stfm_core.frontend.uncertainty`).
     * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
     * else the essential matrix: on a keyframe without any depth (a segment that has not
-      initialised) its unit translation defines the segment's unit, if VALID; otherwise only
-      its rotation is used (FEW_MATCHES).
+      initialised) its unit translation defines the segment's unit, if VALID; on a keyframe with
+      depth, a VALID pose is scaled by the depth-backed inliers left (at least
+      ``MIN_SCALE_POINTS``; `_scaled_two_view`) and asks for a new keyframe; otherwise only its
+      rotation is used (FEW_MATCHES).
     """
     num_depth = int(np.sum(np.isfinite(depth0) & (depth0 > 0)))
     if num_depth >= config.min_pnp_points:
@@ -262,6 +270,12 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     if pose is None:
         return None
     status = _inlier_status(pose.num_inliers, config)
+    if keyframe_has_depth and status is TrackingStatus.VALID:
+        assert estimated is not None
+        scaled = _scaled_two_view(kpts0, kpts1, depth0, pose.T_0to1, pose.inliers, estimated.covariance, K0, K1,
+                                  parallax, estimated.residual_std_px, config)
+        if scaled is not None:
+            return scaled
     if keyframe_has_depth or status is not TrackingStatus.VALID:
         return _rotation_only(kpts0, kpts1, K0, K1, pose.R, pose.inliers, TrackingStatus.FEW_MATCHES, parallax,
                               config)
@@ -271,17 +285,49 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
                           translation_observed=True, parallax_px=parallax, pixel_std=estimated.residual_std_px)
 
 
-def _first_baseline_covariance(published: np.ndarray, T_0to1: np.ndarray) -> np.ndarray:
+def _scaled_two_view(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, T_unit: np.ndarray,
+                     inliers: np.ndarray, published: np.ndarray, K0: np.ndarray, K1: np.ndarray, parallax: float,
+                     pixel_std: float, config: FrontEndConfig) -> Optional[MotionEstimate]:
+    """The essential-matrix pose `T_unit` (unit translation) in the keyframe's scale, from the depth-backed
+    inliers too few for PnP: each one triangulated at unit baseline gives the baseline length as its
+    known depth over its triangulated one; the median is the scale, and its standard error (from the
+    ratios' robust spread) the length's uncertainty in the covariance. None with fewer than
+    MIN_SCALE_POINTS such points (then only the rotation is used)."""
+    known = inliers & np.isfinite(depth0) & (depth0 > 0)
+    if known.sum() < MIN_SCALE_POINTS:
+        return None
+    depth_at_unit = triangulate(kpts0[known], kpts1[known], T_unit, K0, K1, config.min_triangulation_deg)[:, 2]
+    ratios = depth0[known][np.isfinite(depth_at_unit)] / depth_at_unit[np.isfinite(depth_at_unit)]
+    if len(ratios) < MIN_SCALE_POINTS:
+        return None
+    scale = float(np.median(ratios))
+    # the median's standard error: sqrt(pi / 2) times the mean's, for normal errors (MAD * 1.4826: their std)
+    relative_std = (np.sqrt(np.pi / 2) * 1.4826 * float(np.median(np.abs(ratios / scale - 1.0)))
+                    / np.sqrt(len(ratios)))
+    T_0to1 = np.array(T_unit, np.float64, copy=True)
+    T_0to1[:3, 3] *= scale
+    covariance = _first_baseline_covariance(published, T_0to1, scale, relative_std)
+    return MotionEstimate(status=TrackingStatus.VALID, T_0to1=T_0to1, inliers=inliers, covariance=covariance,
+                          translation_observed=True, parallax_px=parallax, pixel_std=pixel_std, needs_keyframe=True)
+
+
+def _first_baseline_covariance(published: np.ndarray, T_0to1: np.ndarray, scale: float = 1.0,
+                               relative_std: float = 0.0) -> np.ndarray:
     """(6, 6) right-perturbation covariance of the frame pose (module convention) from the
     essential matrix's published one (parent axes, magnitude unknown). The Sampson errors it comes
     from leave the points out, so the poorly known depths of a narrow baseline are accounted for
     (a reprojection covariance on triangulated points would take them as exact). The baseline is
     the segment's unit, so its magnitude is exact by definition: the UNOBSERVED_VARIANCE along
-    it is taken out again."""
+    it is taken out again. With `scale` (the baseline's length when the unit one is scaled by
+    depths, `_scaled_two_view`) the translation's errors grow by it, and the length's own
+    uncertainty, `relative_std` of it, is put back along the baseline."""
     T_kc = np.linalg.inv(T_0to1)
     direction = T_kc[:3, 3] / np.linalg.norm(T_kc[:3, 3])
     parent = np.array(published, np.float64, copy=True)
     parent[:3, :3] -= UNOBSERVED_VARIANCE * np.outer(direction, direction)
+    parent[:3, :] *= scale
+    parent[:, :3] *= scale
+    parent[:3, :3] += (relative_std * scale) ** 2 * np.outer(direction, direction)
     J = np.zeros((6, 6))
     J[:3, :3] = J[3:, 3:] = T_kc[:3, :3]
     right = J.T @ parent @ J

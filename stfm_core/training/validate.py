@@ -19,7 +19,7 @@ from ..errors import StfmError
 from ..model import STFMNet
 from ..settings import REFINEMENTS
 from .sequence_validation import SEQUENCE_FAMILIES, SEQUENCE_FRAMES, validate_sequences
-from .validation import PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
+from .validation import EXTRA_FAMILIES, PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -36,13 +36,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--clips", type=int, default=24, help="held-out clips per sequence family")
     parser.add_argument("--clip-frames", type=int, default=SEQUENCE_FRAMES,
                         help="frames per clip (each through the front end)")
-    parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES + SEQUENCE_FAMILIES,
+    parser.add_argument("--family", action="append", choices=VALIDATION_FAMILIES + EXTRA_FAMILIES + SEQUENCE_FAMILIES,
                         help="families to run (default: every pair family)")
     parser.add_argument("--texture-dir")
     parser.add_argument("--match-threshold", type=float,
                         help="theta_c for every checkpoint (default: each one's own setting)")
     parser.add_argument("--refine", choices=REFINEMENTS,
                         help="sub-pixel refinement for every checkpoint (default: each one's own setting)")
+    parser.add_argument("--search-below", type=float,
+                        help="rotation / scale search share for every checkpoint (default: each one's own setting)")
     parser.add_argument("--suite", action="store_true",
                         help="the promotion suite (every pair family at 640x480, streets and corridors also at "
                              "1008x304, then the clips through the front end) instead of --family / --size; the first "
@@ -67,7 +69,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             parser.error(f"--checkpoint name {name!r} is given twice")
         try:
             overrides = {name: value for name, value in (("match_threshold", args.match_threshold),
-                                                         ("refine", args.refine)) if value is not None}
+                                                         ("refine", args.refine),
+                                                         ("search_below", args.search_below)) if value is not None}
             loaded = checkpoints.load_checkpoint(path, **overrides)
             net = STFMNet(loaded.config)
             checkpoints.load_into(net, loaded.state_dict, path)
@@ -77,8 +80,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         networks.append((name, net))
     # pair families: precision is the share of matches within 5e-4 epipolar distance; clips: the share of
     # VALID frames (AUC there is of the motions since the first frame of the front end's trajectory)
-    print("| checkpoint | family | size | pairs / clips | AUC@5 | AUC@10 | AUC@20 | precision / valid % | matches |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+    print("| checkpoint | family | size | pairs / clips | AUC@5 | AUC@10 | AUC@20 | precision / valid % | matches | "
+          "searched |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
     auc10: dict[str, list[float]] = {}
     for name, net in networks:
         for family, width, height in runs:
@@ -93,8 +97,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                 r = validate(net, count, width, height, args.texture_dir, torch.device("cpu"), family, progress=label)
                 share = r["val_precision"]
             auc10.setdefault(name, []).append(r["val_auc10"])
+            searched = f"{r['val_searched']:.0f}" if "val_searched" in r else "-"  # clips: not counted
             print(f"| {name} | {family} | {width}x{height} | {count} | {r['val_auc5']:.1f} | "
-                  f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {share:.1f} | {r['val_matches']:.0f} |", flush=True)
+                  f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {share:.1f} | {r['val_matches']:.0f} | "
+                  f"{searched} |", flush=True)
     if args.suite and len(networks) > 1:
         print(promotion_verdicts(auc10, [f"{family} {w}x{h}" for family, w, h in runs]))
     return 0

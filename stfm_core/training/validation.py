@@ -13,11 +13,13 @@ from tqdm import tqdm
 
 from ..data.sample import RGBDPair
 from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
+from ..matcher import Matcher
 from ..model import STFMNet
-from ..preprocess import normalise_images
-from ..refine import apply_refine
 
 VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
+# Families outside the promotion suite: photo planes turned by any angle and zoomed 1/3-3x, beyond the
+# training data, for the rotation / scale search (stfm_core.search).
+EXTRA_FAMILIES = ("photo_planes_turned",)
 # The promotion suite: (family, width, height). Every pair family at 640x480, the resolution users run, and
 # the forward-motion families again at 1008x304, the format a 1241x376 car camera (KITTI's) is matched at
 # under the default pixel cap (1006x305): there the coarse grid is 126 x 38 cells, and a student can gain
@@ -45,25 +47,17 @@ def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[
 @torch.no_grad()
 def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
              device: torch.device, family: str = "rooms_v1", progress: Optional[str] = None) -> dict[str, float]:
-    """Match `count` held-out pairs with the network's default settings (its `refine` setting included, as
-    `Matcher` applies it); AUC in percent. With
-    `progress`, a progress bar of that name on stderr."""
+    """Match `count` held-out pairs through `Matcher` with the network's default settings (`refine` and the
+    rotation / scale search included); AUC in percent, and how many pairs the search matched in another
+    view. With `progress`, a progress bar of that name on stderr."""
     was_training = net.training
-    net.eval()
-    errors, precisions, counts = [], [], []
+    matcher = Matcher(net.config, _model=net, device=device)
+    errors, precisions, counts, searched = [], [], [], 0
     pairs = validation_pairs(count, width, height, texture_dir, family)
     for pair in tqdm(pairs, desc=progress, unit="pair", file=sys.stderr, leave=False, disable=progress is None):
-        def tensor(img: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(img).permute(2, 0, 1)[None].float().div(255).to(device)
-        d0 = torch.from_numpy(pair.depth0)[None].to(device)
-        d1 = torch.from_numpy(pair.depth1)[None].to(device)
-        x0 = normalise_images(tensor(pair.image0), net.config.in_channels, d0)
-        x1 = normalise_images(tensor(pair.image1), net.config.in_channels, d1)
-        m = net(x0, x1)
-        refined = apply_refine(net.config.match.refine, pair.image0, pair.image1, m.keypoints0.cpu().numpy(),
-                               m.keypoints1.cpu().numpy())
-        k0 = refined.keypoints0[refined.kept].astype(np.float64)
-        k1 = refined.keypoints1[refined.kept].astype(np.float64)
+        result = matcher.match(pair.image0, pair.image1, pair.depth0, pair.depth1)
+        searched += result.searched is not None
+        k0, k1 = result.keypoints0.astype(np.float64), result.keypoints1.astype(np.float64)
         counts.append(len(k0))
         dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
         precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
@@ -72,7 +66,10 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
             errors.append(np.inf)
         else:
             errors.append(max(relative_pose_error(pose.R, pose.t, pair.T_0to1[:3, :3], pair.T_0to1[:3, 3])))
+    # Matcher keeps the weights channels_last (faster inference); training goes on in the default layout
+    net.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # (as in Matcher)
     net.train(was_training)
     auc = pose_auc(errors, (5, 10, 20))
     return {"val_auc5": 100 * auc[5], "val_auc10": 100 * auc[10], "val_auc20": 100 * auc[20],
-            "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts))}
+            "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts)),
+            "val_searched": float(searched)}
