@@ -32,6 +32,7 @@ class PairStats:
     publish_s: float
     num_matches: int
     num_inliers: Optional[int]
+    searched: bool = False  # the matches come from the rotation / scale search (stfm_core.search)
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,7 @@ class MonitorSnapshot:
     lost_total: dict[str, int]  # what DDS reported lost before it arrived (message_lost)
     processed_rate_hz: float
     processed_total: int
+    searched_total: int  # pairs matched in a turned or zoomed view (each costs several passes)
     latency_ms_p50: Optional[float]
     latency_ms_max: Optional[float]
     last_latency_ms: Optional[float]
@@ -79,6 +81,7 @@ class Monitor:
         self._received_total = {name: 0 for name in self.streams}
         self._lost_total = {name: 0 for name in self.streams}
         self._processed_total = 0
+        self._searched_total = 0
         self._pairs: list[PairStats] = []
         self._last: Optional[PairStats] = None
         self._problems_at_start = self.problems.snapshot()
@@ -95,6 +98,7 @@ class Monitor:
     def on_processed(self, stats: PairStats) -> None:
         with self._lock:
             self._processed_total += 1
+            self._searched_total += stats.searched
             self._pairs.append(stats)
             self._last = stats
 
@@ -114,6 +118,7 @@ class Monitor:
                 lost_total=dict(self._lost_total),
                 processed_rate_hz=len(pairs) / period,
                 processed_total=self._processed_total,
+                searched_total=self._searched_total,
                 latency_ms_p50=float(np.median(latency_ms)) if pairs else None,
                 latency_ms_max=float(latency_ms.max()) if pairs else None,
                 last_latency_ms=None if last is None else last.latency_s * 1e3,

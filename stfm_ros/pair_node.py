@@ -68,4 +68,5 @@ class PairNode(MatcherNodeBase[PairMessages, MatchingPipeline]):
         self._monitor.on_processed(PairStats(
             latency_s=latency_s, wait_s=start - put_time, decode_s=timings.decode_s, model_s=timings.match_s,
             pose_s=timings.pose_s, publish_s=published - start - timings.total_s,
-            num_matches=result.num_matches, num_inliers=None if result.pose is None else result.pose.num_inliers))
+            num_matches=result.num_matches, num_inliers=None if result.pose is None else result.pose.num_inliers,
+            searched=result.searched))

@@ -128,6 +128,8 @@ class PairMatches:
     confidence: np.ndarray
     depth0: Optional[np.ndarray]
     timings: Timings
+    # found by the matcher's rotation / scale search in a turned or zoomed view (MatchResult.searched)
+    searched: bool = False
 
     @property
     def num_matches(self) -> int:
@@ -187,7 +189,8 @@ class MatchingPipeline:
             keypoints1=np.asarray(result.keypoints1, np.float32).reshape(-1, 2),
             confidence=np.asarray(result.confidence, np.float32).reshape(-1),
             depth0=None if decoded.depth0 is None else sample_depth(decoded.depth0, result.keypoints0),
-            timings=Timings(decode_s=t1 - t0, match_s=t2 - t1))
+            timings=Timings(decode_s=t1 - t0, match_s=t2 - t1),
+            searched=result.searched is not None)
 
     def estimate(self, matches: PairMatches) -> PairResult:
         """Add the relative pose (or the reason there is none)."""

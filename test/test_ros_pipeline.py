@@ -219,10 +219,13 @@ def test_diagnostics_message_carries_figures_and_level():
     monitor.on_lost("image1", 2)
     monitor.on_processed(PairStats(latency_s=0.05, wait_s=0.01, decode_s=0.001, model_s=0.03, pose_s=0.004,
                                    publish_s=0.002, num_matches=120, num_inliers=80))
+    monitor.on_processed(PairStats(latency_s=0.05, wait_s=0.01, decode_s=0.001, model_s=0.03, pose_s=0.004,
+                                   publish_s=0.002, num_matches=90, num_inliers=80, searched=True))
     now[0] = 102.0
     snap = monitor.snapshot(dropped_total=3, unmatched_total={"image0": 1, "image1": 0})
     values = diagnostic_values(diagnostics_msg(snap, "n: matching", 5), "n: matching")
-    assert values["input_rate_hz.image0"] == "2.00" and values["processed_rate_hz"] == "0.50"
+    assert values["input_rate_hz.image0"] == "2.00" and values["processed_rate_hz"] == "1.00"
+    assert values["processed_total"] == "2" and values["searched_total"] == "1"
     assert values["received_total.image0"] == "4" and values["received_total.image1"] == "0"
     assert values["lost_total.image0"] == "0" and values["lost_total.image1"] == "2"
     assert values["latency_ms_max"] == "50.0" and values["model_ms_mean"] == "30.00"

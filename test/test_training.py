@@ -202,7 +202,7 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
     every = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}", "--match-threshold",
                             "0"], capture_output=True, text=True, timeout=300)
     assert every.returncode == 0, every.stderr
-    assert float(every.stdout.strip().splitlines()[-1].strip("| ").split("|")[-1]) > 0
+    assert float(every.stdout.strip().splitlines()[-1].strip("| ").split("|")[-2]) > 0  # the matches column
     out_of_range = subprocess.run([*command, "--checkpoint", f"tiny={tmp_path / 'run' / 'model.pt'}",
                                    "--match-threshold", "1.5"], capture_output=True, text=True, timeout=300)
     assert out_of_range.returncode == 2 and "match_threshold" in out_of_range.stderr
@@ -227,8 +227,9 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     Trainer(TrainConfig(out_dir=str(tmp_path / "run"), max_steps=1, role="student", use_mqd=False,
                         use_attentive=False, **SMALL)).run()
     model = tmp_path / "run" / "model.pt"
+    # without the rotation / scale search: a one-step model would search every pair (the search: test_search.py)
     command = [sys.executable, "-m", "stfm_core.training.validate", "--suite", "--pairs", "1", "--clips", "1",
-               "--clip-frames", "3", "--checkpoint", f"a={model}", "--checkpoint", f"b={model}"]
+               "--clip-frames", "3", "--search-below", "0", "--checkpoint", f"a={model}", "--checkpoint", f"b={model}"]
     no_photos = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert no_photos.returncode == 2 and "--texture-dir" in no_photos.stderr and "Traceback" not in no_photos.stderr
     photos = tmp_path / "photos"
@@ -244,7 +245,7 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     assert "| a | street | 1008x304 | 1 |" in out.stdout
     for clip in ("room_clip | 640x480", "street_drive | 1008x304", "corridor_walk | 1008x304"):
         row = next(line for line in rows if f"| a | {clip} | 1 |" in line)
-        auc5, auc10, auc20, valid, matches = (float(x) for x in row.strip("| ").split("|")[4:])
+        auc5, auc10, auc20, valid, matches = (float(x) for x in row.strip("| ").split("|")[4:9])
         assert 0 <= auc5 <= auc10 <= auc20 <= 100 and 0 <= valid <= 100 and matches >= 0, row
     assert "b: met (worst" in out.stdout and "+0.0)" in out.stdout  # the same weights: level everywhere
     twice = subprocess.run([sys.executable, "-m", "stfm_core.training.validate", "--suite", "--texture-dir",
