@@ -7,7 +7,8 @@ Rows:
     pairs/s in fp32 and bf16 with the streamed coarse matching, and the dense coarse matching (the N x N
     dual-softmax matrix, the pre-issue-11 path) as the baseline; fp32 with the other thread count
     (2 when auto gives 1); fp32 without the sub-pixel refinement (`refine` off: what it costs) and with
-    `refine` corners;
+    `refine` corners; fp32 without the rotation / scale search (`search_below` 0: what its check costs a
+    pair that matches), and image 1 turned by 120 degrees with and without it (what a searched pair costs);
   * full (LoFTR size, grey, seeded random weights) vs kornia's LoFTR with the same weights at 640x480 and
     threshold 0 (every mutual nearest pair goes through the fine stage), interleaved against drift;
   * full at 1600x1200 (streamed) and at 1280x960 (dense = baseline, and streamed), each in a fresh
@@ -98,23 +99,33 @@ def bench_lite(repeats: int, threads: int) -> tuple[dict, Matcher, tuple[np.ndar
     student.resize_long_side = 640
     a, b = load_pair(640, 480)
 
-    def run(precision: str, dense: bool = False, n_threads: int = threads, refine: str = "ncc"):
+    # image 1 turned by 120 degrees (on a canvas that holds it): beyond training, what the search is for
+    turn = cv2.getRotationMatrix2D((319.5, 239.5), 120, 1.0)
+    turn[:, 2] += (400 - 320, 400 - 240)
+    turned = cv2.warpAffine(b, turn, (800, 800), flags=cv2.INTER_LINEAR)
+
+    def run(precision: str, dense: bool = False, n_threads: int = threads, refine: str = "ncc",
+            search_below: float = 0.1, image1: np.ndarray = b):
         def call():
             student.threads, student.precision = n_threads, precision  # Matcher.match applies both
-            student.refine = refine
+            student.refine, student.search_below = refine, search_below
             with dense_coarse(student) if dense else contextlib.nullcontext():
-                return student.match(a, b)
+                return student.match(a, image1)
         return call
 
     other = 2 if resolve_threads(threads) == 1 else 1
     fns = {"fp32": run("fp32"), "bf16": run("bf16"), "fp32 dense (baseline)": run("fp32", True),
            "bf16 dense (baseline)": run("bf16", True), f"fp32 {other} thread(s)": run("fp32", n_threads=other),
-           "fp32 refine off": run("fp32", refine="off"), "fp32 refine corners": run("fp32", refine="corners")}
+           "fp32 refine off": run("fp32", refine="off"), "fp32 refine corners": run("fp32", refine="corners"),
+           "fp32 search off": run("fp32", search_below=0.0),
+           "fp32 turned 120, search": run("fp32", image1=turned),
+           "fp32 turned 120, no search": run("fp32", search_below=0.0, image1=turned)}
     ms, out = interleaved(fns, repeats)
-    student.threads, student.precision, student.refine = threads, "fp32", "ncc"
+    student.threads, student.precision, student.refine, student.search_below = threads, "fp32", "ncc", 0.1
     print(f"lite student, Matcher.match, Middlebury pair 640x480, threshold {student.match_threshold}")
     for name in fns:
-        print(f"  {name:24s} {ms[name]:8.1f} ms = {1000 / ms[name]:5.2f} pairs/s  {len(out[name]):6d} matches")
+        view = "" if out[name].searched is None else f"  (searched: turned {out[name].searched.turn_deg} deg)"
+        print(f"  {name:27s} {ms[name]:8.1f} ms = {1000 / ms[name]:5.2f} pairs/s  {len(out[name]):6d} matches{view}")
     for precision in ("fp32", "bf16"):
         same = same_matches(out[precision], out[f"{precision} dense (baseline)"])
         print(f"  streamed == dense matches ({precision}): {same}")
