@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stfm_core.search import HYPOTHESES, make_view
+from stfm_core.search import FIRST_STAGE, HYPOTHESES, Hypothesis, make_view, second_stage
 
 
 @pytest.mark.parametrize("turn", [0, 45, 90, 135, 180, 225, 270, 315])
@@ -43,6 +43,11 @@ def test_hypotheses_cover_every_turn_and_zoom_once() -> None:
     keys = {(h.turn_deg, h.shrink) for h in HYPOTHESES}
     assert len(keys) == len(HYPOTHESES) == 23 and (0, None) not in keys  # the first pass is the identity
     assert {turn for turn, _ in keys} == set(range(0, 360, 45))
+    # two stages: each turn alone and each zoom alone, then the winning turn with each zoom
+    assert len(FIRST_STAGE) == 9 and {(h.turn_deg, h.shrink) for h in FIRST_STAGE} == {
+        *((turn, None) for turn in range(45, 360, 45)), (0, "image0"), (0, "image1")}
+    assert {(h.turn_deg, h.shrink) for h in second_stage(Hypothesis(90, None))} == {(90, "image0"), (90, "image1")}
+    assert second_stage(Hypothesis(0, "image1")) == ()
 
 
 def test_a_turned_pair_is_matched_with_the_search(embedded_student, rendered_pair) -> None:
