@@ -64,5 +64,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         args.out.unlink(missing_ok=True)
         print(f"stfm match: error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    print(f"{len(result)} matches in {1000 * elapsed:.0f} ms; picture: {args.out}")
+    view = result.searched  # the rotation / scale search's view, None for the images as given (and SIFT / ORB)
+    found = "" if view is None else (f" (found with image 1 turned {view.turn_deg} degrees"
+                                     f"{'' if view.shrink is None else f', {view.shrink} at half size'})")
+    print(f"{len(result)} matches{found} in {1000 * elapsed:.0f} ms; picture: {args.out}")
     return 0

@@ -89,3 +89,13 @@ def test_a_pair_matched_as_given_keeps_its_matches(embedded_student, rendered_pa
         embedded_student.search_below = 0.1
     assert searched.searched is None and len(plain) > 100
     np.testing.assert_array_equal(searched.keypoints1, plain.keypoints1)
+
+
+def test_stfm_match_says_which_view_the_matches_come_from(rendered_pair, tmp_path, capsys) -> None:
+    from stfm_core import match_cli
+    paths = [tmp_path / "a.png", tmp_path / "b.png"]
+    for path, image in zip(paths, (rendered_pair.image0, np.rot90(rendered_pair.image0))):
+        assert cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+    assert match_cli.main([str(paths[0]), str(paths[1]), "--out", str(tmp_path / "m.png")]) == 0
+    # np.rot90 turns image 1 a quarter counter-clockwise: the view turns it back by 270 degrees
+    assert "(found with image 1 turned 270 degrees)" in capsys.readouterr().out
