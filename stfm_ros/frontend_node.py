@@ -93,4 +93,4 @@ class FrontEndNode(MatcherNodeBase[FrameMessages, FrontEndPipeline]):
         self._monitor.on_processed(PairStats(
             latency_s=latency_s, wait_s=start - put_time, decode_s=timings.decode_s, model_s=timings.match_s,
             pose_s=timings.geometry_s, publish_s=published - start - timings.total_s,
-            num_matches=record.result.num_matches, num_inliers=record.result.num_inliers))
+            num_matches=record.result.num_matches, num_inliers=record.result.num_inliers, searched=record.searched))

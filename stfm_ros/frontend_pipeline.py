@@ -70,6 +70,7 @@ class FrameRecord:
     reset: bool
     problems: tuple[Problem, ...]
     timings: FrameTimings
+    searched: bool = False  # a match of this frame came from the rotation / scale search (stfm_core.search)
 
 
 @dataclass(frozen=True)
@@ -103,13 +104,15 @@ class TrackingState:
 
 class _TimedMatcher:
     """Forwards ``match`` to ``inner`` and adds up the seconds it took (the front end may match a
-    frame twice: against its keyframe, then against the last lost frame). Forwards ``settings``
+    frame twice: against its keyframe, then against the last lost frame), and whether the rotation /
+    scale search found any of them in another view (``searched``). Forwards ``settings``
     too, so that the front end scales its pixel thresholds to the matcher's working resolution
     (`stfm_core.frontend.frontend.matcher_pixel_scale`) as it would for ``inner`` itself."""
 
     def __init__(self, inner: PairMatcher) -> None:
         self.inner = inner
         self.seconds = 0.0
+        self.searched = False
 
     @property
     def settings(self) -> Optional[MatchSettings]:
@@ -121,9 +124,11 @@ class _TimedMatcher:
               depth1: Optional[np.ndarray] = None) -> MatchResult:
         start = time.perf_counter()
         try:
-            return self.inner.match(image0, image1, depth0, depth1)
+            result = self.inner.match(image0, image1, depth0, depth1)
         finally:
             self.seconds += time.perf_counter() - start
+        self.searched |= result.searched is not None
+        return result
 
 
 class FrontEndPipeline:
@@ -173,7 +178,7 @@ class FrontEndPipeline:
 
         matcher = self.matcher
         self.match_settings.apply_to(matcher)
-        self._timed.inner, self._timed.seconds = matcher, 0.0
+        self._timed.inner, self._timed.seconds, self._timed.searched = matcher, 0.0, False
         self._frontend.config = self.config
         reset = self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns
         if reset:
@@ -191,4 +196,5 @@ class FrontEndPipeline:
         return FrameRecord(stamp_ns=stamp_ns, frame_id=str(inputs.image.header.frame_id), result=result, reset=reset,
                            problems=tuple(problems),
                            timings=FrameTimings(decode_s=decoded - start, match_s=match_s,
-                                                geometry_s=max(tracked - decoded - match_s, 0.0)))
+                                                geometry_s=max(tracked - decoded - match_s, 0.0)),
+                           searched=self._timed.searched)

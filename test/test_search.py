@@ -99,3 +99,14 @@ def test_stfm_match_says_which_view_the_matches_come_from(rendered_pair, tmp_pat
     assert match_cli.main([str(paths[0]), str(paths[1]), "--out", str(tmp_path / "m.png")]) == 0
     # np.rot90 turns image 1 a quarter counter-clockwise: the view turns it back by 270 degrees
     assert "(found with image 1 turned 270 degrees)" in capsys.readouterr().out
+
+
+def test_the_front_end_pipeline_notes_a_searched_match(embedded_student, rendered_pair) -> None:
+    """What the front-end node counts in /diagnostics (searched_total): whether a frame's matches came from
+    a searched view."""
+    from stfm_ros.frontend_pipeline import _TimedMatcher
+    timed = _TimedMatcher(embedded_student)
+    timed.match(rendered_pair.image0, rendered_pair.image1)
+    assert not timed.searched and timed.seconds > 0
+    timed.match(rendered_pair.image0, np.ascontiguousarray(np.rot90(rendered_pair.image0)))
+    assert timed.searched
