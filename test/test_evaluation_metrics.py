@@ -138,6 +138,11 @@ def test_homography_corner_error_buckets() -> None:
     assert summary["auc@3"] == 0.0
     assert summary["auc@5"] == pytest.approx(60.0, abs=1e-4)  # (4 / 2 + 1) / 5
     assert summary["auc@10"] == pytest.approx(80.0, abs=1e-4)  # (4 / 2 + 6) / 10
+    # a pair matched in a view of the rotation / scale search is counted as such
+    searched = protocol.evaluate(pair, Matches(grid, grid + [4.0, 0.0], np.ones(len(grid)), 0.0, searched=True),
+                                 OpenCVEstimator())
+    assert searched.searched and not result.searched
+    assert summary["searched"] == 0 and protocol.summarize([result, searched])["searched"] == 1
 
 
 def test_homography_top_1000_by_confidence() -> None:

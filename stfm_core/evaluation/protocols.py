@@ -43,12 +43,14 @@ WXBS_DRAW_THRESHOLD_PX = 3.0
 
 @dataclass
 class Matches:
-    """A method's output on one pair: kpts0, kpts1 (N, 2) float64 pixels, confidence (N,), seconds."""
+    """A method's output on one pair: kpts0, kpts1 (N, 2) float64 pixels, confidence (N,), seconds, and
+    whether the rotation / scale search found them in another view (`stfm_core.search`)."""
 
     kpts0: np.ndarray
     kpts1: np.ndarray
     confidence: np.ndarray
     time_s: float
+    searched: bool = False
 
     def __len__(self) -> int:
         return len(self.kpts0)
@@ -68,6 +70,7 @@ class PosePairResult:
     num_inliers: int
     precision: dict[float, float] = field(default_factory=dict)  # epipolar threshold -> share
     num_correct: dict[float, int] = field(default_factory=dict)
+    searched: bool = False  # matched in a view of the rotation / scale search
 
     @property
     def pose_error(self) -> float:
@@ -81,6 +84,7 @@ class HomographyPairResult:
     time_s: float
     corner_error: float  # px at short side 480, inf on failure
     mma: dict[float, float] = field(default_factory=dict)  # px threshold -> share of matches
+    searched: bool = False
 
 
 @dataclass
@@ -90,6 +94,7 @@ class CorrespondencePairResult:
     time_s: float
     median_gt_error: float  # px, inf on failure
     recall: dict[float, float] = field(default_factory=dict)  # px threshold -> share of GT corrs
+    searched: bool = False
 
 
 PairResult = Union[PosePairResult, HomographyPairResult, CorrespondencePairResult]
@@ -100,6 +105,7 @@ def _common_summary(results: Sequence[PairResult]) -> dict[str, float]:
         "pairs": float(len(results)),
         "matches": float(np.mean([r.num_matches for r in results])) if results else 0.0,
         "time_ms": float(np.mean([r.time_s for r in results]) * 1000) if results else 0.0,
+        "searched": float(sum(r.searched for r in results)),
     }
 
 
@@ -140,8 +146,8 @@ class PoseProtocol:
             err_R, err_t = relative_pose_error(pose.R, pose.t, gt.T_0to1[:3, :3], gt.T_0to1[:3, 3])
             inliers = pose.num_inliers
         return PosePairResult(
-            name=pair.name, num_matches=len(matches), time_s=matches.time_s, err_R=err_R, err_t=err_t,
-            num_inliers=inliers, precision=_shares_below(epi, EPIPOLAR_THRESHOLDS),
+            name=pair.name, num_matches=len(matches), time_s=matches.time_s, searched=matches.searched, err_R=err_R,
+            err_t=err_t, num_inliers=inliers, precision=_shares_below(epi, EPIPOLAR_THRESHOLDS),
             num_correct={t: int((epi < t).sum()) for t in EPIPOLAR_THRESHOLDS},
         )
 
@@ -200,8 +206,8 @@ class HomographyProtocol:
             corner = np.inf
         reproj = np.linalg.norm(warp_points_homography(matches.kpts0, gt.H_0to1) - matches.kpts1, axis=1)
         return HomographyPairResult(
-            name=pair.name, num_matches=len(matches), time_s=matches.time_s, corner_error=corner,
-            mma=_shares_below(reproj, PIXEL_THRESHOLDS),
+            name=pair.name, num_matches=len(matches), time_s=matches.time_s, searched=matches.searched,
+            corner_error=corner, mma=_shares_below(reproj, PIXEL_THRESHOLDS),
         )
 
     def summarize(self, results: Sequence[HomographyPairResult]) -> dict[str, float]:
@@ -257,7 +263,7 @@ class CorrespondenceProtocol:
         else:
             errors = epipolar_distance_px(gt.points0, gt.points1, F)
         return CorrespondencePairResult(
-            name=pair.name, num_matches=len(matches), time_s=matches.time_s,
+            name=pair.name, num_matches=len(matches), time_s=matches.time_s, searched=matches.searched,
             median_gt_error=float(np.median(errors)), recall=_shares_below(errors, PIXEL_THRESHOLDS),
         )
 

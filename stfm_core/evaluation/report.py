@@ -28,7 +28,8 @@ COLUMNS: dict[str, list[tuple[str, str, int]]] = {
         ("recall@5", "R@5px", 1), ("recall@10", "R@10px", 1),
     ],
 }
-COMMON_COLUMNS = [("matches", "#matches", 0), ("time_ms", "ms/pair", 0), ("failures", "fail", 0)]
+COMMON_COLUMNS = [("matches", "#matches", 0), ("time_ms", "ms/pair", 0), ("searched", "searched", 0),
+                  ("failures", "fail", 0)]  # searched: pairs matched in a view of the rotation / scale search
 HEADLINE = {"pose": ("auc@5", "auc@10", "auc@20"), "homography": ("auc@3", "auc@5", "auc@10"),
             "correspondence": ("maa@10",)}
 HEADLINE_NAME = {"pose": "pose AUC@5/10/20°", "homography": "H AUC@3/5/10px", "correspondence": "mAA@10px"}

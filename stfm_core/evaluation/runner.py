@@ -90,7 +90,7 @@ def run_matcher(method: Method, pair: EvalPair) -> Matches:
     elapsed = time.perf_counter() - start
     return Matches(np.asarray(result.keypoints0, np.float64).reshape(-1, 2),
                    np.asarray(result.keypoints1, np.float64).reshape(-1, 2),
-                   np.asarray(result.confidence, np.float64).reshape(-1), elapsed)
+                   np.asarray(result.confidence, np.float64).reshape(-1), elapsed, result.searched is not None)
 
 
 def run_dataset(
