@@ -82,7 +82,7 @@ class MatchSettings:
     search_below: float = _setting(
         0.1, "rotation and scale search: a pair whose matches agree on one epipolar geometry for fewer than this share "
         "of image 0's coarse cells is tried again with image 1 turned by multiples of 45 degrees and either image at "
-        "half size, and a view with more than twice the consistent matches replaces it (stfm_core.search; about four "
+        "half size, and a view with more than twice the consistent matches replaces it (stfm_core.search; about five "
         "times the work on such a pair); 0 = never (a bounded time per pair)", low=0.0, high=1.0)
     threads: int = _setting(0, "CPU threads of torch (0 = auto: one per core less one, 1..4; 1 on two cores, "
                             "where a second thread runs several times slower once another process is busy)",
