@@ -110,16 +110,25 @@ def network_size(width: int, height: int, long_side: Optional[int],
             int(math.ceil(height / COARSE_SCALE) * COARSE_SCALE))
 
 
+def resize_image(image: np.ndarray, depth: Optional[np.ndarray], size: tuple[int, int]
+                 ) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """An image (and its HxW depth) at `size` (W, H): area interpolation when shrinking, bilinear when
+    enlarging, nearest neighbours for depth; unchanged at its own size. The one resize of the network's input
+    (`prepare`, and the views of `stfm_core.search`)."""
+    h, w = image.shape[:2]
+    if size == (w, h):
+        return image, depth
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR)
+    return image, None if depth is None else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+
+
 def prepare(image: np.ndarray, depth: Optional[np.ndarray], long_side: Optional[int],
             device: torch.device, max_pixels: Optional[int] = None) -> PreparedImage:
     """Downscale to the `long_side` and `max_pixels` caps (area interpolation; see network_size), pad
     bottom-right to multiples of 8."""
     h, w = image.shape[:2]
     rw, rh, pw, ph = network_size(w, h, long_side, max_pixels)
-    if (rw, rh) != (w, h):
-        image = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA)
-        if depth is not None:
-            depth = cv2.resize(depth, (rw, rh), interpolation=cv2.INTER_NEAREST)
+    image, depth = resize_image(image, depth, (rw, rh))
     rgb = torch.zeros((1, 3, ph, pw), dtype=torch.float32)
     rgb[0, :, :rh, :rw] = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
     depth_t = None

@@ -25,6 +25,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .preprocess import resize_image
+
 TURNS_DEG = tuple(range(0, 360, 45))
 SHRINK = 0.5  # a zoom hypothesis shows one image at half its size
 SEARCH_RESOLUTION = 0.5  # the hypotheses are compared at this share of the working resolution (per side)
@@ -88,15 +90,13 @@ class View:
 
 def make_view(image: np.ndarray, size: tuple[int, int], turn_deg: int = 0,
               depth: Optional[np.ndarray] = None) -> View:
-    """`image` resized to `size` (W, H; area interpolation when shrinking, as `preprocess.prepare` does), then
+    """`image` resized to `size` (W, H; `preprocess.resize_image`, as `preprocess.prepare` does), then
     turned by `turn_deg` counter-clockwise on screen about its centre onto the canvas that holds it all
     (0 outside the image); `depth` (the image's HxW metres) the same way with nearest neighbours."""
     h, w = image.shape[:2]
     rw, rh = size
     to_resized = np.array([[rw / w, 0.0, 0.0], [0.0, rh / h, 0.0]])  # the pixel convention of prepare
-    if (rw, rh) != (w, h):
-        image = cv2.resize(image, (rw, rh), interpolation=cv2.INTER_AREA if rw < w else cv2.INTER_LINEAR)
-        depth = None if depth is None else cv2.resize(depth, (rw, rh), interpolation=cv2.INTER_NEAREST)
+    image, depth = resize_image(image, depth, (rw, rh))
     if turn_deg % 360 == 0:
         return View(image, depth, to_resized)
     c, s = (round(math.cos(math.radians(turn_deg)), 12), round(math.sin(math.radians(turn_deg)), 12))
