@@ -39,6 +39,7 @@
     frontend_pnp_ransac_px: 2.0  # [0.05..50]
     frontend_ransac_confidence: 0.999  # [0.5..1]
     frontend_min_pnp_points: 12  # [6..100000]
+    frontend_refined_only_share: 0.3  # [0..1]
     frontend_keyframe_min_overlap: 0.6  # [0..1]
     frontend_keyframe_min_inliers: 80  # [0..100000]
     frontend_keyframe_max_parallax_px: 40.0  # [0..5000]

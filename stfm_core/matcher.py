@@ -45,6 +45,9 @@ class MatchResult:
     # the view of the rotation / scale search the matches were found in (`stfm_core.search`); None: the
     # images as given (always, with search_below 0)
     searched: Optional[Hypothesis] = None
+    # (N,) bool: image 1's point was placed by the patch correlation at full resolution (`refine` ncc or
+    # corners; as precise as SIFT's, the others 2-3x less: stfm_core.refine); None: not refined
+    refined: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.keypoints0.shape[0])
@@ -163,7 +166,7 @@ class Matcher:
         kept = refined.kept
         return MatchResult(refined.keypoints0[kept], refined.keypoints1[kept], found.confidence[kept],
                            found.coarse_keypoints0[kept], found.coarse_keypoints1[kept], found.fine_std[kept],
-                           found.searched)
+                           found.searched, None if self.refine == "off" else refined.moved[kept])
 
     def _search(self, first: MatchResult, image0: np.ndarray, image1: np.ndarray,
                 depth0: Optional[np.ndarray], depth1: Optional[np.ndarray],

@@ -143,6 +143,9 @@ FRONTEND_PARAMETERS: tuple[ParamSpec, ...] = (
               float_range=(0.5, 0.9999999)),
     ParamSpec("frontend_min_pnp_points", _FRONTEND.min_pnp_points, "frontend: depth-backed matches needed for "
               "PnP; with fewer, two-view geometry is used", int_range=(6, 100_000, 1)),
+    ParamSpec("frontend_refined_only_share", _FRONTEND.refined_only_share, "frontend: track on the matches the "
+              "stfm matcher refined at full resolution alone when they are at least this share of all (1 = always "
+              "all)", float_range=(0.0, 1.0)),
     ParamSpec("frontend_keyframe_min_overlap", _FRONTEND.keyframe_min_overlap, "frontend: a new keyframe when "
               "the inliers fall below this fraction of the most the keyframe had", float_range=(0.0, 1.0)),
     ParamSpec("frontend_keyframe_min_inliers", _FRONTEND.keyframe_min_inliers, "frontend: a new keyframe when "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import doctest
 import hashlib
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -703,3 +704,39 @@ def test_too_few_depths_for_pnp_still_give_a_scaled_pose_and_a_new_keyframe() ->
     assert abs(np.median(lengths) / truth - 1) < 0.03
     ratio = np.std(lengths) / np.sqrt(np.mean(np.square(predicted)))
     assert 1 / 1.5 < ratio < 1.5, f"empirical / predicted sigma {ratio:.2f} (measured 1.29)"
+
+
+class HalfRefinedMatcher:
+    """The oracle's matches, every other one marked refined (exact) and the rest 2 px off per axis
+    (seeded), as `stfm_core.Matcher` reports them with `MatchResult.refined`."""
+
+    def __init__(self, inner: OracleMatcher) -> None:
+        self.inner = inner
+        self.rng = np.random.default_rng(0)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
+        r = self.inner.match(image0, image1)
+        refined = np.arange(len(r)) % 2 == 0
+        noise = np.where(refined[:, None], 0.0, self.rng.normal(0.0, 2.0, r.keypoints1.shape))
+        noisy = OracleMatcher._result(r.keypoints0, r.keypoints1 + noise)
+        return MatchResult(noisy.keypoints0, noisy.keypoints1, noisy.confidence, noisy.coarse_keypoints0,
+                           noisy.coarse_keypoints1, noisy.fine_std, refined=refined)
+
+
+def test_tracking_uses_the_refined_matches_alone_when_there_are_enough(small_sequence: list[StereoFrame]) -> None:
+    """Half the matches refined (exact), half 2 px off: by default only the refined half is tracked
+    and the poses are exact; with refined_only_share 1 every match is used and the poses are not."""
+    def run_with(share: float) -> tuple[float, float]:
+        frontend = FrontEnd(HalfRefinedMatcher(OracleMatcher(small_sequence)), replace(SMALL, refined_only_share=share))
+        results = run(frontend, small_sequence[:6])[1:]
+        assert all(r.status is TrackingStatus.VALID for r in results)
+        error = max(np.linalg.norm(r.T_world_camera[:3, 3] - gt_pose(small_sequence, i + 1)[:3, 3])
+                    for i, r in enumerate(results))
+        return sum(r.num_matches for r in results) / len(results), error
+
+    (refined_matches, refined_error), (all_matches, all_error) = run_with(0.3), run_with(1.0)
+    assert 0.45 < refined_matches / all_matches < 0.55
+    assert refined_error < 1e-3 < all_error, (refined_error, all_error)
+    with pytest.raises(InputError):
+        FrontEndConfig(refined_only_share=1.5)

@@ -100,6 +100,12 @@ def test_closer_to_the_true_epipolar_lines_on_a_rendered_pair(rendered_pair, emb
 
     # measured 0.0071 -> 0.0054 (normalised units) with the embedded student
     assert np.median(epipolar(refined)) < 0.85 * np.median(epipolar(fine))
+    # MatchResult.refined says which points the correlation placed: those are the precise ones
+    assert fine.refined is None and refined.refined is not None and refined.refined.shape == (len(refined),)
+    moved = np.abs(refined.keypoints1 - fine.keypoints1).max(axis=1) > 0
+    np.testing.assert_array_equal(refined.refined, moved)
+    assert 0.2 < refined.refined.mean() < 1.0
+    assert np.median(epipolar(refined)[refined.refined]) < np.median(epipolar(refined)[~refined.refined])
 
 
 def test_corners_sharper_and_cleaner_on_a_rendered_pair(rendered_pair, embedded_student) -> None:

@@ -78,6 +78,15 @@ class _Matches:
         return len(self.confidence)
 
 
+def _unique(kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One observation per keyframe point and per frame pixel, the most confident match winning;
+    returned by ascending confidence: kpts0 (M, 2), kpts1 (M, 2), confidence (M,)."""
+    order = np.argsort(-confidence, kind="stable")
+    kpts0, kpts1, confidence = kpts0[order], kpts1[order], confidence[order]
+    keep = first_occurrences(kpts0) & first_occurrences(kpts1)
+    return kpts0[keep][::-1], kpts1[keep][::-1], confidence[keep][::-1]
+
+
 def sample_depth(depth: Optional[np.ndarray], kpts: np.ndarray) -> np.ndarray:
     """(N,) depth at the nearest pixel of each keypoint (N, 2); NaN where invalid, outside, or no map."""
     out = np.full(len(kpts), np.nan)
@@ -204,14 +213,14 @@ class FrontEnd:
             raise ValueError(f"{type(self.matcher).__name__}.match returned {len(kpts0)} keypoints0, "
                              f"{len(kpts1)} keypoints1 and {len(confidence)} confidences")
         finite = np.isfinite(kpts0).all(axis=1) & np.isfinite(kpts1).all(axis=1) & np.isfinite(confidence)
-        kpts0, kpts1, confidence = kpts0[finite], kpts1[finite], confidence[finite]
-        # One observation per keyframe point and per frame pixel: the most confident match wins.
-        order = np.argsort(-confidence, kind="stable")
-        kpts0, kpts1, confidence = kpts0[order], kpts1[order], confidence[order]
-        keep = first_occurrences(kpts0) & first_occurrences(kpts1)
-        raw0, raw1 = kpts0[keep][::-1], kpts1[keep][::-1]
-        return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence[keep][::-1],
-                        raw0)
+        tracked = finite.copy()
+        refined = getattr(result, "refined", None)
+        if refined is not None:
+            refined = np.asarray(refined, bool).reshape(-1)
+            if len(refined) == len(finite) and refined[finite].sum() >= self.config.refined_only_share * finite.sum():
+                tracked &= refined  # the precise ones carry the geometry alone
+        raw0, raw1, confidence = _unique(kpts0[tracked], kpts1[tracked], confidence[tracked])
+        return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence, raw0)
 
     # -- tracking ------------------------------------------------------------------------------
     def _estimate(self, keyframe: _Keyframe, frame: _Frame,
