@@ -19,6 +19,7 @@
     ransac_threshold_px: 1.0  # [0.05..50]
     ransac_confidence: 0.99999  # [0.5..1]
     min_inliers: 15  # [5..100000]
+    refined_only_share: 0.3  # [0..1]
     sync_slop: 0.02  # [0..1]
     sync_queue_size: 60  # [1..1000]
     camera_info_wait: 0.5  # [0..10]

@@ -197,7 +197,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         raise SystemExit("--max-frames must be >= 2")
     if not args.data.is_dir():
         raise SystemExit(f"no data folder {args.data}")
-    matcher = make_matchers(["stfm"], args.weights, None)["stfm"]
+    matcher = make_matchers(["stfm"], args.weights, {})["stfm"]
     sequences = find_sequences(args.data, [s.strip() for s in args.sequences.split(",") if s.strip()],
                                args.max_frames)
     rows = []

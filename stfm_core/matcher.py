@@ -25,6 +25,22 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 EMBEDDED = {"student": "student_lite.pt", "teacher": "teacher_lite.pt"}
 
 
+# The share of a pair's matches that must be refined for the refined ones alone to carry its geometry
+# (`precise_matches`); below it the pair correlates poorly throughout (e.g. a strong change of light).
+REFINED_ONLY_SHARE = 0.3
+
+
+def precise_matches(refined: Optional[np.ndarray], count: int, share: float = REFINED_ONLY_SHARE) -> np.ndarray:
+    """(count,) bool: the matches a pose is estimated from. The refined ones (``MatchResult.refined``,
+    (count,) bool: as precise as SIFT's, the others 2-3x less) when they are at least ``share`` of
+    all (1: only when all are, i.e. always all); all when there is no such flag (None, or another
+    length) or too few are refined."""
+    if refined is None or np.shape(refined) != (count,):
+        return np.ones(count, bool)
+    refined = np.asarray(refined, bool)
+    return refined.copy() if count and refined.sum() >= share * count else np.ones(count, bool)
+
+
 @dataclass
 class MatchResult:
     """Matches of one pair, in pixels of the images as given (x right, y down).

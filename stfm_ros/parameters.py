@@ -23,6 +23,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 
 from stfm_core.errors import InputError
 from stfm_core.frontend import FrontEndConfig
+from stfm_core.matcher import REFINED_ONLY_SHARE
 from stfm_core.matchers import CLASSICAL, PEERS
 from stfm_core.settings import DEFAULTS, KINDS, SETTINGS, MatchSettings
 
@@ -191,6 +192,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("ransac_confidence", 0.99999, "student/teacher: RANSAC confidence", float_range=(0.5, 0.9999999)),
     ParamSpec("min_inliers", 15, "student/teacher: fewer RANSAC inliers and no pose is published",
               int_range=(5, 100_000, 1)),
+    ParamSpec("refined_only_share", REFINED_ONLY_SHARE, "student/teacher: the pose rests on the matches the stfm "
+              "matcher refined at full resolution alone when they are at least this share of all (1 = all)",
+              float_range=(0.0, 1.0)),
     ParamSpec("sync_slop", 0.02, "largest stamp difference (s) within a synchronised set",
               float_range=(0.0, 1.0)),
     ParamSpec("sync_queue_size", INPUT_DEPTH, "messages kept per input while waiting for partners (60: 2 s at "
@@ -261,6 +265,7 @@ def node_config(values: Mapping[str, Any]) -> NodeConfig:
         ransac_threshold_px=float(checked["ransac_threshold_px"]),
         ransac_confidence=float(checked["ransac_confidence"]),
         min_inliers=int(checked["min_inliers"]),
+        refined_only_share=float(checked["refined_only_share"]),
     )
     if checked["weights"] in RGB_MATCHER_NAMES and checked["mode"] == "teacher":
         raise InputError(f"weights `{checked['weights']}` matches RGB images only; mode teacher needs an RGB-D "

@@ -22,6 +22,7 @@ import numpy as np
 from stfm_core import Matcher
 from stfm_core.camera import CameraModel, CameraModelError
 from stfm_core.errors import InputError
+from stfm_core.matcher import REFINED_ONLY_SHARE, precise_matches
 from stfm_core.matchers import PairMatcher
 from stfm_core.pose import EstimatedPose, essential_pose, pnp_pose
 from stfm_core.settings import MatchSettings
@@ -37,12 +38,15 @@ class PipelineSettings:
     ``match``: the stfm matcher's live settings (stfm_core.settings.MatchSettings, checked there).
     ``ransac_threshold_px``: inlier threshold in pixels (essential matrix and PnP reprojection).
     ``min_inliers``: fewer RANSAC inliers than this and no pose is reported.
+    ``refined_only_share``: the pose rests on the matches refined at full resolution alone when they
+    are at least this share of all (`stfm_core.matcher.precise_matches`; 1 = all).
     """
 
     match: MatchSettings = MatchSettings()
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.99999
     min_inliers: int = 15
+    refined_only_share: float = REFINED_ONLY_SHARE
 
     def apply_to(self, matcher: PairMatcher) -> None:
         """Give the stfm matcher these match settings. Other pair matchers (SiftMatcher) have none
@@ -130,6 +134,8 @@ class PairMatches:
     timings: Timings
     # found by the matcher's rotation / scale search in a turned or zoomed view (MatchResult.searched)
     searched: bool = False
+    # (N,) bool: placed by the full-resolution refinement (MatchResult.refined); None: not said
+    refined: Optional[np.ndarray] = None
 
     @property
     def num_matches(self) -> int:
@@ -190,14 +196,20 @@ class MatchingPipeline:
             confidence=np.asarray(result.confidence, np.float32).reshape(-1),
             depth0=None if decoded.depth0 is None else sample_depth(decoded.depth0, result.keypoints0),
             timings=Timings(decode_s=t1 - t0, match_s=t2 - t1),
-            searched=result.searched is not None)
+            searched=result.searched is not None,
+            refined=None if getattr(result, "refined", None) is None else np.asarray(result.refined, bool).reshape(-1))
 
     def estimate(self, matches: PairMatches) -> PairResult:
         """Add the relative pose (or the reason there is none)."""
         t0 = time.perf_counter()
         kpts0, kpts1 = matches.keypoints0.astype(np.float64), matches.keypoints1.astype(np.float64)
-        pose, pose_problem = estimate_pose(kpts0, kpts1, matches.decoded, self.settings,
-                                           depth_at_kpts0=matches.depth0)
+        precise = precise_matches(matches.refined, matches.num_matches, self.settings.refined_only_share)
+        pose, pose_problem = estimate_pose(kpts0[precise], kpts1[precise], matches.decoded, self.settings,
+                                           depth_at_kpts0=None if matches.depth0 is None else matches.depth0[precise])
+        if pose is not None:  # inliers over every match: the imprecise ones are not
+            inliers = np.zeros(matches.num_matches, bool)
+            inliers[precise] = pose.relative.inliers
+            pose = replace(pose, relative=replace(pose.relative, inliers=inliers))
         timings = replace(matches.timings, pose_s=time.perf_counter() - t0)
         return PairResult(
             **{f.name: getattr(matches, f.name) for f in fields(PairMatches)} | {"timings": timings},

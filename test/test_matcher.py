@@ -140,3 +140,16 @@ def test_bf16_keeps_the_matches() -> None:
     assert len(kept) >= 0.8 * len(fp32)
     dist = np.linalg.norm(fp32.keypoints1[[i for i, _ in kept]] - bf16.keypoints1[[j for _, j in kept]], axis=1)
     assert np.median(dist) < 0.5
+
+
+def test_precise_matches_are_the_refined_ones_when_enough_are() -> None:
+    from stfm_core.matcher import precise_matches
+
+    refined = np.array([True, False, True, False])
+    np.testing.assert_array_equal(precise_matches(refined, 4, 0.3), refined)
+    np.testing.assert_array_equal(precise_matches(refined, 4, 0.6), np.ones(4, bool))  # too few: all
+    np.testing.assert_array_equal(precise_matches(refined, 4, 1.0), np.ones(4, bool))
+    np.testing.assert_array_equal(precise_matches(np.ones(4, bool), 4, 1.0), np.ones(4, bool))
+    np.testing.assert_array_equal(precise_matches(None, 3), np.ones(3, bool))  # nothing said: all
+    np.testing.assert_array_equal(precise_matches(refined, 5), np.ones(5, bool))  # not these matches' flags
+    assert precise_matches(np.zeros(0, bool), 0).shape == (0,)

@@ -29,6 +29,7 @@ from stfm_ros.parameters import PARAMETERS, SPECS, node_config, params_yaml
 from stfm_ros.pipeline import (
     DecodedPair,
     MatchingPipeline,
+    PairMatches,
     PairMessages,
     PairResult,
     PipelineSettings,
@@ -294,3 +295,26 @@ def test_embedded_student_recovers_the_rendered_pose(rendered_pair, embedded_stu
     err_R, err_t = relative_pose_error(result.pose.relative.R, result.pose.relative.t,
                                        rendered_pair.T_0to1[:3, :3], rendered_pair.T_0to1[:3, 3])
     assert err_R <= stated_pose_error.rotation_deg and err_t <= stated_pose_error.translation_direction_deg
+
+
+@pytest.mark.parametrize("share", [0.3, 1.0])
+def test_the_pose_rests_on_the_refined_matches(rendered_pair, share):
+    """Half the matches refined (exact), half 3 px off: by default the pose uses the refined half
+    alone (the others are never inliers) and is closer to the truth; refined_only_share 1 uses all."""
+    k0, k1 = true_matches(rendered_pair, count=600, noise_px=0.0)
+    refined = np.arange(len(k0)) % 2 == 0
+    k1 = k1 + np.where(refined[:, None], 0.0, np.random.default_rng(1).normal(0, 3.0, k1.shape))
+    decoded = DecodedPair(STAMP, "cam0", rendered_pair.image0, rendered_pair.image1, None, None,
+                          rendered_pair.K0, rendered_pair.K1)
+    matches = PairMatches(STAMP, "cam0", decoded, k0.astype(np.float32), k1.astype(np.float32),
+                          np.ones(len(k0), np.float32), None, Timings(), refined=refined)
+    result = MatchingPipeline(untrained(), PipelineSettings(refined_only_share=share)).estimate(matches)
+    assert result.pose is not None and result.inliers is not None and result.inliers.shape == (len(k0),)
+    np.testing.assert_array_equal(result.inliers, result.pose.relative.inliers)
+    err_R, err_t = relative_pose_error(result.pose.relative.R, result.pose.relative.t,
+                                       rendered_pair.T_0to1[:3, :3], rendered_pair.T_0to1[:3, 3])
+    if share < 1:
+        assert not result.inliers[~refined].any() and result.inliers[refined].mean() > 0.9
+        assert err_R < 0.05 and err_t < 0.5, (err_R, err_t)
+    else:
+        assert result.inliers[~refined].any()

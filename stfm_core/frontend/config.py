@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 
 from stfm_core.errors import InputError
+from stfm_core.matcher import REFINED_ONLY_SHARE
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,8 @@ class FrontEndConfig:
     Matches:
         refined_only_share: with a matcher that says which matches it refined at the image's full
             resolution (`stfm_core.MatchResult.refined`: `refine` ncc or corners), tracking uses
-            those alone when they are at least this share of all: the others are 2-3x less precise
+            those alone when they are at least this share of all (`stfm_core.matcher.precise_matches`):
+            the others are 2-3x less precise
             (KITTI: median epipolar error 1.7 px against 0.56 px, SIFT's 0.77 px) and pull the PnP
             and essential-matrix poses. Below it (a pair that correlates poorly throughout, e.g. a
             strong change of light) all are used; 1 = always all.
@@ -73,7 +75,7 @@ class FrontEndConfig:
     pnp_ransac_px: float = 2.0
     ransac_confidence: float = 0.999
     min_pnp_points: int = 12
-    refined_only_share: float = 0.3
+    refined_only_share: float = REFINED_ONLY_SHARE
     keyframe_min_overlap: float = 0.6
     keyframe_min_inliers: int = 80
     keyframe_max_parallax_px: float = 40.0

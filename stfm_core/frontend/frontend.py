@@ -22,6 +22,7 @@ from stfm_core.frontend.uncertainty import (
     triangulated_depths,
 )
 from stfm_core.geometry import first_occurrences, normalize_keypoints, se3_inverse
+from stfm_core.matcher import precise_matches
 from stfm_core.matchers import PairMatcher
 from stfm_core.preprocess import check_depth, check_image, network_size
 from stfm_core.settings import MatchSettings
@@ -213,12 +214,10 @@ class FrontEnd:
             raise ValueError(f"{type(self.matcher).__name__}.match returned {len(kpts0)} keypoints0, "
                              f"{len(kpts1)} keypoints1 and {len(confidence)} confidences")
         finite = np.isfinite(kpts0).all(axis=1) & np.isfinite(kpts1).all(axis=1) & np.isfinite(confidence)
-        tracked = finite.copy()
         refined = getattr(result, "refined", None)
-        if refined is not None:
-            refined = np.asarray(refined, bool).reshape(-1)
-            if len(refined) == len(finite) and refined[finite].sum() >= self.config.refined_only_share * finite.sum():
-                tracked &= refined  # the precise ones carry the geometry alone
+        refined = None if refined is None or np.shape(refined) != finite.shape else np.asarray(refined, bool)[finite]
+        kpts0, kpts1, confidence = kpts0[finite], kpts1[finite], confidence[finite]
+        tracked = precise_matches(refined, len(confidence), self.config.refined_only_share)
         raw0, raw1, confidence = _unique(kpts0[tracked], kpts1[tracked], confidence[tracked])
         return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence, raw0)
 
