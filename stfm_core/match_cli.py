@@ -67,5 +67,6 @@ def main(argv: Optional[list[str]] = None) -> int:
     view = result.searched  # the rotation / scale search's view, None for the images as given (and SIFT / ORB)
     found = "" if view is None else (f" (found with image 1 turned {view.turn_deg} degrees"
                                      f"{'' if view.shrink is None else f', {view.shrink} at half size'})")
-    print(f"{len(result)} matches{found} in {1000 * elapsed:.0f} ms; picture: {args.out}")
+    refined = "" if result.refined is None else f", {int(result.refined.sum())} refined at full resolution"
+    print(f"{len(result)} matches{refined}{found} in {1000 * elapsed:.0f} ms; picture: {args.out}")
     return 0

@@ -5,6 +5,7 @@ code 2, no traceback, nothing left behind, and the output checked before the mod
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -139,7 +140,8 @@ def test_match_writes_the_picture(image_files, lite_checkpoint, tmp_path, capsys
     assert match_cli.main([str(image_files[0]), str(image_files[1]), "--weights", str(lite_checkpoint),
                            "--match-threshold", "0", "--max-matches", "7", "--threads", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert out.stat().st_size > 0 and f"picture: {out}" in printed and printed.startswith("7 matches in "), printed
+    assert out.stat().st_size > 0 and f"picture: {out}" in printed, printed
+    assert re.match(r"7 matches, \d refined at full resolution in \d+ ms", printed), printed
 
 
 def test_match_takes_a_matcher_name(image_files, tmp_path, capsys):
