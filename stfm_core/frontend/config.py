@@ -17,10 +17,9 @@ class FrontEndConfig:
     `stfm_core.Matcher` that downscales a larger image (``resize_long_side``, ``max_pixels``).
     `FrontEnd` turns them into image pixels with `in_image_pixels`, so that a 1241x376 KITTI frame
     matched at 1006x305 gets the tolerances of the matcher's working pixels and its coarse grid's
-    spacing (x1.23; on held-out synthetic drives at that size, tracking on the refined matches with
-    the noise thresholds left in image pixels scored 59.7 / 74.4 / 86.3 against 70.2 / 81.9 / 89.2
-    scaled). Counts are not scaled: how many inliers make a pose trustworthy does not depend on the
-    image's size.
+    spacing (x1.23; also with its refined matches, which scored better on held-out drives at that
+    size than with the noise thresholds left in image pixels: README, Visual odometry). Counts are
+    not scaled: how many inliers make a pose trustworthy does not depend on the image's size.
 
     Tracking status (per frame, against the current keyframe):
         min_matches: fewer matches than this (after removing duplicates), or fewer geometric
@@ -49,10 +48,9 @@ class FrontEndConfig:
         refined_only_share: with a matcher that says which matches it refined at the image's full
             resolution (`stfm_core.MatchResult.refined`: `refine` ncc or corners), tracking uses
             those alone when they are at least this share of all (`stfm_core.matcher.precise_matches`):
-            the others are 2-3x less precise
-            (KITTI: median epipolar error 1.7 px against 0.56 px, SIFT's 0.77 px) and pull the PnP
-            and essential-matrix poses. Below it (a pair that correlates poorly throughout, e.g. a
-            strong change of light) all are used; 1 = always all.
+            the others are 2-3x less precise (KITTI: median epipolar error 1.7 px against 0.56 px,
+            SIFT's 0.77 px) and pull the PnP and essential-matrix poses. Below it (a pair that
+            correlates poorly throughout, e.g. a strong change of light) all are used; 1 = always all.
 
     Track identity:
         same_point_px: a keyframe keypoint within this distance of a keypoint already seen in

@@ -79,15 +79,6 @@ class _Matches:
         return len(self.confidence)
 
 
-def _unique(kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One observation per keyframe point and per frame pixel, the most confident match winning;
-    returned by ascending confidence: kpts0 (M, 2), kpts1 (M, 2), confidence (M,)."""
-    order = np.argsort(-confidence, kind="stable")
-    kpts0, kpts1, confidence = kpts0[order], kpts1[order], confidence[order]
-    keep = first_occurrences(kpts0) & first_occurrences(kpts1)
-    return kpts0[keep][::-1], kpts1[keep][::-1], confidence[keep][::-1]
-
-
 def sample_depth(depth: Optional[np.ndarray], kpts: np.ndarray) -> np.ndarray:
     """(N,) depth at the nearest pixel of each keypoint (N, 2); NaN where invalid, outside, or no map."""
     out = np.full(len(kpts), np.nan)
@@ -214,12 +205,16 @@ class FrontEnd:
             raise ValueError(f"{type(self.matcher).__name__}.match returned {len(kpts0)} keypoints0, "
                              f"{len(kpts1)} keypoints1 and {len(confidence)} confidences")
         finite = np.isfinite(kpts0).all(axis=1) & np.isfinite(kpts1).all(axis=1) & np.isfinite(confidence)
-        refined = getattr(result, "refined", None)
-        refined = None if refined is None or np.shape(refined) != finite.shape else np.asarray(refined, bool)[finite]
-        kpts0, kpts1, confidence = kpts0[finite], kpts1[finite], confidence[finite]
-        tracked = precise_matches(refined, len(confidence), self.config.refined_only_share)
-        raw0, raw1, confidence = _unique(kpts0[tracked], kpts1[tracked], confidence[tracked])
-        return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence, raw0)
+        refined = getattr(result, "refined", None)  # matchers other than stfm's say nothing
+        tracked = finite & precise_matches(refined, len(finite), self.config.refined_only_share)
+        kpts0, kpts1, confidence = kpts0[tracked], kpts1[tracked], confidence[tracked]
+        # One observation per keyframe point and per frame pixel: the most confident match wins.
+        order = np.argsort(-confidence, kind="stable")
+        kpts0, kpts1, confidence = kpts0[order], kpts1[order], confidence[order]
+        keep = first_occurrences(kpts0) & first_occurrences(kpts1)
+        raw0, raw1 = kpts0[keep][::-1], kpts1[keep][::-1]
+        return _Matches(keyframe.frame.camera.undistort(raw0), frame.camera.undistort(raw1), confidence[keep][::-1],
+                        raw0)
 
     # -- tracking ------------------------------------------------------------------------------
     def _estimate(self, keyframe: _Keyframe, frame: _Frame,
