@@ -646,14 +646,17 @@ def test_pnp_on_triangulated_depths_covariance_matches_monte_carlo(path: str, mo
 
 def test_narrow_baseline_gives_a_larger_covariance_than_a_wide_one() -> None:
     """The same frame tracked on depths triangulated over a 3 cm and over a 15 cm baseline (same
-    pair error, same pixel noise): the narrow baseline's depths are worse, so is the pose."""
+    pair error, same pixel noise): the narrow baseline's depths are worse, so is the pose -- in
+    every axis, and most along the motion (x), whose length the depths alone fix (its direction
+    and the rotation also come from the epipolar geometry, which a poor depth does not spoil)."""
     rng = np.random.default_rng(1)
     points_w = _scene(rng)
     sigma = {}
     for baseline in (0.03, 0.15):
         draw = _draw(points_w, [_pose([0.0, -0.01, 0.0], [baseline, 0.0, 0.0]), BEYOND], 0.3, np.random.default_rng(2))
         sigma[baseline] = np.sqrt(np.diag(draw["relative covariance"]))
-    assert np.all(sigma[0.03] > 2.0 * sigma[0.15]), (sigma[0.03] / sigma[0.15]).round(2)
+    ratio = sigma[0.03] / sigma[0.15]
+    assert np.all(ratio > 1.0) and ratio[0] > 4.0 and ratio[0] == ratio.max(), ratio.round(2)
 
 
 def test_pnp_inlier_without_its_own_depth_gives_a_finite_covariance() -> None:

@@ -199,7 +199,8 @@ def test_metric_replay_writes_tracks_odometry_and_keyframe_poses(inputs, bag, tm
         p = m.pose.pose.position
         covariance = np.asarray(m.pose.covariance).reshape(6, 6)
         if f.T_world_camera is None:
-            assert np.all(np.diag(covariance) >= 1e6)  # LOST: the pose is held and unknown
+            # LOST: the pose is held and unknown (1e6, rotated into the parent's axes: up to rounding)
+            assert np.all(np.diag(covariance) >= 1e6 * (1 - 1e-12)), np.diag(covariance) - 1e6
             continue
         gt = R_BODY_OPTICAL @ (se3_inverse(first) @ f.T_world_camera)[:3, 3]  # odom: REP 103 axes
         assert np.linalg.norm([p.x - gt[0], p.y - gt[1], p.z - gt[2]]) < 0.01

@@ -16,8 +16,9 @@ import cv2
 import numpy as np
 
 from stfm_core.frontend.config import FrontEndConfig
+from stfm_core.frontend.joint_fit import fit_on_all_matches
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
-from stfm_core.frontend.uncertainty import DepthErrors, pnp_depth_terms
+from stfm_core.frontend.uncertainty import DepthErrors
 from stfm_core.geometry import (
     estimate_pose_pnp,
     make_se3,
@@ -30,7 +31,6 @@ from stfm_core.pose import (
     essential_pose,
     mark_magnitude_unknown,
     pixel_variance,
-    reprojection_covariance,
     rotation_covariance,
 )
 
@@ -208,9 +208,11 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     knows any depth (then a two-view translation would be in a different, unknown scale);
     depth_errors: how uncertain depth0 is (None: exact, as sensor depth is taken).
 
-    * >= ``min_pnp_points`` depth-backed matches: PnP (metric, or in the segment's unit); matches
-      without depth are verified by their epipolar distance under that pose. The covariance is
-      the reprojection one plus what the depth errors add (`stfm_core.frontend.uncertainty`).
+    * >= ``min_pnp_points`` depth-backed matches: PnP RANSAC (metric, or in the segment's unit),
+      then fitted on every match it verifies, each weighted by what it knows
+      (`stfm_core.frontend.joint_fit`: a depth-backed match by its reprojection up to its depth's
+      uncertainty, any other by its epipolar distance); its covariance includes what the depth
+      errors add (`stfm_core.frontend.uncertainty`).
     * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
     * else the essential matrix: on a keyframe without any depth (a segment that has not
       initialised) its unit translation defines the segment's unit, if VALID; on a keyframe with
@@ -226,24 +228,19 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
             no_depth = ~(np.isfinite(depth0) & (depth0 > 0))
             # A PnP inlier may have no depth of its own: it was sampled from another match that
             # rounds to the same pixel (`_sparse_depth`); it is verified like the others without.
-            has_depth = pose.inliers & ~no_depth
             f = np.mean([K1[0, 0], K1[1, 1]])
-            epipolar = symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
-            inliers = has_depth | (no_depth & (epipolar <= 2.0 * (config.ransac_px / f) ** 2))
-            points0 = backproject(kpts0[has_depth], depth0[has_depth], K0)
-            points1 = points0 @ pose.R.T + pose.t
-            covariance, std = reprojection_covariance(points1, kpts1[has_depth], K1)
-            sensitivity = None
-            if depth_errors is not None:
-                rays1 = (points0 / depth0[has_depth, None]) @ pose.R.T
-                used = DepthErrors(depth_errors.variance[has_depth], depth_errors.factor[has_depth])
-                added, sensitivity = pnp_depth_terms(points1, rays1, used, K1)
-                covariance = covariance + added + sensitivity @ sensitivity.T
+            start = pose.inliers | (no_depth & (symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
+                                                <= 2.0 * (config.ransac_px / f) ** 2))
+            fit = fit_on_all_matches(pose.T_0to1, kpts0, kpts1, depth0, start, K0, K1, depth_errors,
+                                     config.pnp_ransac_px, config.ransac_px)
+            # a match whose depth is off is no track: its depth would be carried on
+            inliers = fit.with_depth | (fit.on_line & no_depth)
+            R = fit.T_0to1[:3, :3]
             return MotionEstimate(
-                status=_inlier_status(int(inliers.sum()), config), T_0to1=pose.T_0to1, inliers=inliers,
-                covariance=covariance, translation_observed=True,
-                parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], pose.R, K0, K1))),
-                pixel_std=std, sensitivity=sensitivity)
+                status=_inlier_status(int(inliers.sum()), config), T_0to1=fit.T_0to1, inliers=inliers,
+                covariance=fit.covariance, translation_observed=True,
+                parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], R, K0, K1))),
+                pixel_std=fit.pixel_std, sensitivity=fit.sensitivity)
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
     # The refined essential-matrix pose (its covariance is of another convention; recomputed below).

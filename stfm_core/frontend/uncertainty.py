@@ -12,14 +12,14 @@ the pair (previous keyframe, keyframe). Each depth then has two errors (first or
   depths keep the old error too; the new factor is ``[ray_z L_old - G S, -G Sigma^(1/2)]``
   (compressed to at most MAX_SHARED_SOURCES columns). This error does not average out.
 
-The PnP pose of a frame tracked on those depths (``T_keyframe_camera = T_hat exp(xi)``) is the
-least-squares fit of its reprojections; a depth error ``e_z`` moves it by ``xi = P e_z`` with
-``P = (J^T J)^-1 J^T J_z`` (J: (2M, 6) reprojection Jacobian, J_z: (2M, M) block diagonal of
-``d pixel / d z``). Hence its covariance adds ``P diag(var_z) P^T + S S^T`` with the (6, r)
-sensitivity ``S = P L``, and its error is correlated with the keyframe's world error
-(`chain_covariance`): a camera that moves back to the previous keyframe gets, by PnP on the
-distorted structure, the (wrong) estimated pose of the pair back, so the world error cancels
-instead of adding up.
+The pose of a frame tracked on those depths (``T_keyframe_camera = T_hat exp(xi)``) is the
+weighted fit of `stfm_core.frontend.joint_fit` (reprojections whitened by ``var_z``, epipolar
+distances); a depth error ``e_z`` moves it by ``xi = P e_z``, ``P`` that fit's sensitivity to
+the depths. Hence its covariance adds ``S S^T`` with the (6, r) sensitivity ``S = P L`` (the
+independent ``var_z`` is in the fit's weights), and its error is correlated with the keyframe's
+world error (`chain_covariance`): a camera that moves back to the previous keyframe gets, by PnP
+on the distorted structure, the (wrong) estimated pose of the pair back, so the world error
+cancels instead of adding up.
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ import numpy as np
 
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE
 from stfm_core.geometry import make_se3, normalize_keypoints, skew
-from stfm_core.pose import numeric_jacobian, reprojection_jacobian, so3_exp
+from stfm_core.pose import numeric_jacobian, so3_exp
 
 __all__ = ["DepthErrors", "MAX_SHARED_SOURCES", "adjoint", "right_perturbed", "triangulated_depths",
-           "transferred_depths", "pnp_depth_terms", "chain_covariance", "keyframe_depth_errors"]
+           "transferred_depths", "chain_covariance", "keyframe_depth_errors"]
 
 # Step (pixels, and metres / radians of the pair's pose) of the central differences below: the
 # functions are smooth, so any step far below the noise and far above rounding will do.
@@ -117,29 +117,6 @@ def transferred_depths(points0: np.ndarray, T_0to1: np.ndarray) -> tuple[np.ndar
     G[:, 2] = -1.0
     G[:, 3], G[:, 4] = -X1[:, 1], X1[:, 0]
     return X1[:, 2], along_ray, G
-
-
-def pnp_depth_terms(points1: np.ndarray, rays1: np.ndarray, errors: DepthErrors,
-                    K1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What the keyframe's depth errors do to a PnP pose (module docstring).
-
-    points1: (M, 3) the PnP points in the frame's camera as the pose puts them; rays1: (M, 3)
-    ``d points1 / d z`` (the keyframe rays rotated into the frame); errors: of the M depths.
-    Returns (covariance (6, 6) ``P diag(var_z) P^T``, S (6, r) ``P L``), right perturbation of
-    ``T_keyframe_camera``, translation first; zeros for fewer than 3 points.
-    """
-    r = errors.factor.shape[1]
-    if len(points1) < 3:
-        return np.zeros((6, 6)), np.zeros((6, r))
-    Jp, J = reprojection_jacobian(points1, K1)  # (M, 2, 3), (M, 2, 6): T_keyframe_camera = T_hat exp(xi)
-    Jz = np.einsum("mij,mj->mi", Jp, rays1)  # (M, 2)
-    try:
-        H_inv = np.linalg.inv(np.einsum("mki,mkj->ij", J, J))
-    except np.linalg.LinAlgError:
-        return np.zeros((6, 6)), np.zeros((6, r))
-    P = H_inv @ np.einsum("mki,mk->im", J, Jz)  # (6, M)
-    covariance = (P * errors.variance) @ P.T
-    return 0.5 * (covariance + covariance.T), P @ errors.factor
 
 
 def chain_covariance(T_keyframe_camera: np.ndarray, world_keyframe: np.ndarray, keyframe_cross: np.ndarray,
