@@ -82,6 +82,19 @@ def normalize_keypoints(kpts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (pts - K[[0, 1], [2, 2]][None]) / K[[0, 1], [0, 1]][None]
 
 
+def backproject(kpts: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) at depths (N,) -> camera points (N, 3)."""
+    rays = np.concatenate([normalize_keypoints(kpts, K), np.ones((len(kpts), 1))], axis=1)
+    return rays * np.asarray(depth, np.float64)[:, None]
+
+
+def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera points (N, 3) -> pixels (N, 2)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = points[:, :2] / points[:, 2:3]
+    return uv * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
+
+
 # Cheirality: a triangulated point counts as "in front" only within this many baselines of both
 # cameras. Beyond it the rays are parallel to within the matching noise (1000 baselines = 0.06 deg
 # of parallax, half a pixel at f = 500), so the sign of its depth says nothing about the pose.

@@ -47,6 +47,7 @@ from stfm_core.geometry import (
     estimate_relative_pose,
     make_se3,
     normalize_keypoints,
+    project,
     se3_inverse,
     skew,
 )
@@ -358,12 +359,6 @@ def reprojection_jacobian(points1: np.ndarray, K1: np.ndarray) -> tuple[np.ndarr
     return Jp, Jp @ dX
 
 
-def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = points[:, :2] / points[:, 2:3]
-    return uv * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
-
-
 def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> tuple[np.ndarray, float]:
     """((6, 6) right-perturbation covariance of T_1in0, residual std px) from reprojections.
 
@@ -375,7 +370,7 @@ def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.nda
     if len(points1) < 3:
         return np.diag(np.full(6, UNOBSERVED_VARIANCE)), float("nan")
     J = reprojection_jacobian(points1, K1)[1]
-    variance = pixel_variance(_project(points1, K1) - pixels1)
+    variance = pixel_variance(project(points1, K1) - pixels1)
     return parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD), float(np.sqrt(variance))
 
 
@@ -386,7 +381,7 @@ def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) 
     if len(rays1) < 2:
         return covariance
     J = projection_jacobian(rays1, K1) @ _skew_rows(rays1)
-    variance = pixel_variance(_project(rays1, K1) - pixels1)
+    variance = pixel_variance(project(rays1, K1) - pixels1)
     covariance[3:, 3:] = parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD)
     return covariance
 

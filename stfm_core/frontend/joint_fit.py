@@ -34,7 +34,7 @@ import numpy as np
 
 from stfm_core import pose
 from stfm_core.frontend.uncertainty import DepthErrors, right_perturbed
-from stfm_core.geometry import essential_from_pose, normalize_keypoints
+from stfm_core.geometry import essential_from_pose, normalize_keypoints, project
 from stfm_core.pose import (
     MEDIAN_CHI2_1,
     numeric_jacobian,
@@ -71,12 +71,6 @@ class JointFit:
     sensitivity: Optional[np.ndarray]
     with_depth: np.ndarray
     on_line: np.ndarray
-
-
-def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = points[:, :2] / points[:, 2:3]
-    return uv * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
 
 
 def epipolar_distance_px(kpts0: np.ndarray, kpts1: np.ndarray, T_0to1: np.ndarray, K0: np.ndarray,
@@ -124,7 +118,7 @@ class _Problem:
     def residuals(self, T: np.ndarray, whitening: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """(2 M + K,) whitened residuals: reprojections, then epipolar distances."""
         direction, discount = whitening
-        r = _project(self.points0 @ T[:3, :3].T + T[:3, 3], self.K1) - self.observed1
+        r = project(self.points0 @ T[:3, :3].T + T[:3, 3], self.K1) - self.observed1
         r = (r - (discount * np.sum(r * direction, axis=1))[:, None] * direction) / self.s
         return np.concatenate([r.ravel(), epipolar_distance_px(self.free0, self.free1, T, self.K0, self.K1) / self.s])
 

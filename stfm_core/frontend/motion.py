@@ -20,9 +20,11 @@ from stfm_core.frontend.joint_fit import fit_on_all_matches
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
 from stfm_core.frontend.uncertainty import DepthErrors
 from stfm_core.geometry import (
+    backproject,
     estimate_pose_pnp,
     make_se3,
     normalize_keypoints,
+    project,
     rotation_angle_deg,
     symmetric_epipolar_distance,
 )
@@ -70,19 +72,6 @@ class MotionEstimate:
     @property
     def num_inliers(self) -> int:
         return int(self.inliers.sum())
-
-
-def backproject(kpts: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) at depths (N,) -> camera points (N, 3)."""
-    rays = np.concatenate([normalize_keypoints(kpts, K), np.ones((len(kpts), 1))], axis=1)
-    return rays * np.asarray(depth, np.float64)[:, None]
-
-
-def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera points (N, 3) -> pixels (N, 2)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = points[:, :2] / points[:, 2:3]
-    return uv * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
 
 
 def rotation_parallax(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, K0: np.ndarray,
