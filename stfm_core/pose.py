@@ -141,28 +141,31 @@ def pixel_variance(residuals: np.ndarray) -> float:
     return max(variance, MIN_PIXEL_STD**2)
 
 
-def parameter_covariance(J: np.ndarray, keypoints: np.ndarray, variance: float, systematic_std: float) -> np.ndarray:
+def parameter_covariance(J: np.ndarray, keypoints: np.ndarray, variance: float,
+                         systematic_std: float | np.ndarray) -> np.ndarray:
     """(p, p) covariance of the parameters of a least-squares fit under the noise model of the
     module docstring.
 
     J: residual Jacobian, (M, p) for scalar residuals (Sampson) or (M, k, p) for k-vector ones
     (reprojection); keypoints: (M, 2) pixel position of each residual (binned into the cells of
     the shared error); variance: independent per-axis pixel variance; systematic_std: the shared
-    error per cell, px (SYSTEMATIC_SAMPSON_STD or SYSTEMATIC_PIXEL_STD).
+    error per cell, px (SYSTEMATIC_SAMPSON_STD or SYSTEMATIC_PIXEL_STD), or (M,) one per residual
+    for a fit that mixes the two.
     """
     J = np.asarray(J, np.float64)
     rows = J if J.ndim == 3 else J[:, None, :]
     covariance = _inverse_information(np.einsum("mki,mkj->ij", rows, rows))
-    if systematic_std == 0 or len(rows) == 0 or np.any(np.diag(covariance) >= UNOBSERVED_VARIANCE):
+    shared_std = np.broadcast_to(np.asarray(systematic_std, np.float64), (len(rows),))
+    if not np.any(shared_std) or len(rows) == 0 or np.any(np.diag(covariance) >= UNOBSERVED_VARIANCE):
         return covariance * variance
     k = np.asarray(keypoints, np.float64)
     cell = max(float(np.ptp(k[:, 0])), float(np.ptp(k[:, 1])), 1e-9) / SHARED_ERROR_CELLS
     ix = np.floor((k - k.min(axis=0)) / cell).astype(np.int64)
     _, cell_of = np.unique(ix[:, 0] * (SHARED_ERROR_CELLS + 1) + ix[:, 1], return_inverse=True)
     sums = np.zeros((int(cell_of.max()) + 1, *rows.shape[1:]))
-    np.add.at(sums, cell_of.ravel(), rows)
+    np.add.at(sums, cell_of.ravel(), rows * shared_std[:, None, None])
     shared = covariance @ np.einsum("bki,bkj->ij", sums, sums) @ covariance
-    out = variance * covariance + systematic_std**2 * shared
+    out = variance * covariance + shared
     return np.clip(0.5 * (out + out.T), -UNOBSERVED_VARIANCE, UNOBSERVED_VARIANCE)
 
 

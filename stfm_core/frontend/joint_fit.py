@@ -167,9 +167,13 @@ class _Problem:
         rows = np.zeros((m + len(self.free0), 2, 6))
         rows[:m] = J[:2 * m].reshape(m, 2, 6)
         rows[m:, 0] = J[2 * m:]
-        # rows in pixels of noise s: the independent part is (J^T J)^-1 s^2, the shared one in pixels
+        # rows in pixels of noise s: the independent part is (J^T J)^-1 s^2, the shared one in pixels,
+        # of the model's std per residual type (`stfm_core.pose`): reprojections, then epipolar
+        # distances (1-D across the line, as a Sampson error); read at call time: one home
+        shared_std = np.concatenate([np.full(m, pose.SYSTEMATIC_PIXEL_STD),
+                                     np.full(len(self.free0), pose.SYSTEMATIC_SAMPSON_STD)])
         covariance = parameter_covariance(s * rows, np.concatenate([self.observed1, self.free1]), s**2,
-                                         pose.SYSTEMATIC_PIXEL_STD)  # read at call time: one home
+                                         shared_std)
         if factor is None or m < 3:
             return covariance, None
         z_rows = (1.0 - whitening[1])[:, None] * self.along_depth(T) / s  # (M, 2) d whitened residual / d depth
