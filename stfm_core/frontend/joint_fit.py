@@ -50,7 +50,8 @@ __all__ = ["JointFit", "fit_on_all_matches", "epipolar_distance_px"]
 # reprojection is whitened by its depth, so a few outliers may remain among them
 ITERATIONS = 5
 HUBER = 2.0
-# fit, verify, fit again: RANSAC's inliers are a start, the model's own verification is the end
+# verify-and-fit rounds after the first fit on RANSAC's inliers: those are a start, the model's own
+# verification is the end
 ROUNDS = 2
 # Step of the numeric Jacobian (metres / radians of the pose): far below noise, far above rounding
 POSE_STEP = 1e-6
@@ -197,24 +198,27 @@ def fit_on_all_matches(T_0to1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
     depth-backed match, epipolar distance of any other).
     """
     backed = np.isfinite(depth0) & (depth0 > 0)
-    with_depth, on_line = start & backed, start & ~backed
     variance = np.zeros(len(kpts0)) if depth_errors is None else np.asarray(depth_errors.variance, np.float64)
-    T = np.array(T_0to1, np.float64, copy=True)
-    for _ in range(ROUNDS):
+
+    def fit(with_depth: np.ndarray, on_line: np.ndarray, T: np.ndarray) -> tuple[_Problem, np.ndarray]:
         used = with_depth | on_line
         # The pixel noise from the epipolar distances: unlike reprojections, they hold no depth errors.
         s = float(np.sqrt(pixel_variance(epipolar_distance_px(kpts0[used], kpts1[used], T, K0, K1))))
-        T = _Problem(kpts0, kpts1, depth0, variance, with_depth, on_line, K0, K1, s).solve(T)
+        problem = _Problem(kpts0, kpts1, depth0, variance, with_depth, on_line, K0, K1, s)
+        return problem, problem.solve(T)
+
+    def verify(T: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
         everyone = _Problem(kpts0, kpts1, depth0, variance, backed, ~backed, K0, K1, s)
-        r = everyone.residuals(T, everyone.whitener(T))
-        sizes = everyone.sizes(r) * s  # pixels, along a depth's direction as far as its uncertainty allows
+        sizes = everyone.sizes(everyone.residuals(T, everyone.whitener(T))) * s  # px, a depth's share discounted
         with_depth = np.zeros(len(kpts0), bool)
         with_depth[backed] = sizes[:everyone.m] <= reprojection_px
-        on_line = ~with_depth & (np.abs(epipolar_distance_px(kpts0, kpts1, T, K0, K1)) <= epipolar_px)
-    used = with_depth | on_line
-    s = float(np.sqrt(pixel_variance(epipolar_distance_px(kpts0[used], kpts1[used], T, K0, K1))))
-    problem = _Problem(kpts0, kpts1, depth0, variance, with_depth, on_line, K0, K1, s)
-    T = problem.solve(T)
+        return with_depth, ~with_depth & (np.abs(epipolar_distance_px(kpts0, kpts1, T, K0, K1)) <= epipolar_px)
+
+    problem, T = fit(start & backed, start & ~backed, np.array(T_0to1, np.float64, copy=True))
+    for _ in range(ROUNDS):
+        with_depth, on_line = verify(T, problem.s)
+        problem, T = fit(with_depth, on_line, T)
+    s = problem.s
     # What the fit's own residuals say of the noise (each whitened component N(0, 1) if the model
     # holds): more, and the covariance grows with it -- depth errors the model does not know of
     # (a carried track's depth read a few pixels off its point) -- never less than the pixel noise.
