@@ -205,10 +205,8 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
       then fitted on every match it verifies, each weighted by what it knows
       (`stfm_core.frontend.joint_fit`: a depth-backed match by its reprojection up to its depth's
       uncertainty, any other by its epipolar distance); its covariance includes what the depth
-      errors add (`stfm_core.frontend.uncertainty`); it asks for a new keyframe when fewer than
-      ``keyframe_min_inliers`` of its inliers have a depth.
-    * else, median parallax < ``min_parallax_px`` and the essential matrix's translation direction
-      not known to ``max_direction_std_deg`` (`_direction_known`): rotation only (LOW_PARALLAX).
+      errors add (`stfm_core.frontend.uncertainty`).
+    * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
     * else the essential matrix: on a keyframe without any depth (a segment that has not
       initialised) its unit translation defines the segment's unit, if VALID; on a keyframe with
       depth, a VALID pose is scaled by the depth-backed inliers left (at least
