@@ -9,7 +9,6 @@ keyframe depths add to a PnP covariance: `stfm_core.frontend.uncertainty`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -21,7 +20,6 @@ from stfm_core.frontend.joint_fit import fit_on_all_matches
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
 from stfm_core.frontend.uncertainty import DepthErrors
 from stfm_core.geometry import (
-    RelativePose,
     backproject,
     estimate_pose_pnp,
     make_se3,
@@ -31,7 +29,6 @@ from stfm_core.geometry import (
     symmetric_epipolar_distance,
 )
 from stfm_core.pose import (
-    EstimatedPose,
     covariance_in_parent_axes,
     essential_pose,
     mark_magnitude_unknown,
@@ -68,9 +65,8 @@ class MotionEstimate:
     parallax_px: float
     pixel_std: float
     sensitivity: Optional[np.ndarray] = None
-    # the keyframe's depth-backed matches run out (PnP verified fewer than keyframe_min_inliers, or a
-    # two-view pose was scaled by the few left): the frame must become the keyframe while its tracks
-    # can still be given depths, or every later frame would end the same way (rotation only)
+    # the keyframe's depth-backed matches no longer support PnP (a two-view pose scaled by the few left):
+    # the frame must become the keyframe, or every later frame would end the same way
     needs_keyframe: bool = False
 
     @property
@@ -233,8 +229,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
                 status=_inlier_status(int(inliers.sum()), config), T_0to1=fit.T_0to1, inliers=inliers,
                 covariance=fit.covariance, translation_observed=True,
                 parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], R, K0, K1))),
-                pixel_std=fit.pixel_std, sensitivity=fit.sensitivity,
-                needs_keyframe=int(fit.with_depth.sum()) < config.keyframe_min_inliers)
+                pixel_std=fit.pixel_std, sensitivity=fit.sensitivity)
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
     # The refined essential-matrix pose (its covariance is of another convention; recomputed below).
@@ -253,7 +248,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     if pose is not None and rotation_angle_deg(pose.R.T @ R) < MAX_ROTATION_DISAGREEMENT_DEG:
         R = pose.R
     parallax = float(np.median(rotation_parallax(kpts0, kpts1, R, K0, K1)))
-    if parallax < config.min_parallax_px and not _direction_known(estimated, pose, config):
+    if parallax < config.min_parallax_px:
         # Matches with a little parallax miss the rotation model but still fit an epipolar
         # geometry (degenerate for the translation, not for verifying matches).
         inliers = rot_inliers | epipolar_inliers(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
@@ -274,20 +269,6 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     covariance = _first_baseline_covariance(estimated.covariance, pose.T_0to1)
     return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
                           translation_observed=True, parallax_px=parallax, pixel_std=estimated.residual_std_px)
-
-
-def _direction_known(estimated: Optional[EstimatedPose], pose: Optional[RelativePose],
-                     config: FrontEndConfig) -> bool:
-    """Whether the essential matrix fixes the translation's direction to within
-    ``max_direction_std_deg`` (its covariance's largest standard deviation across the baseline)
-    with at least ``min_inliers`` inliers, so that a parallax below ``min_parallax_px`` still
-    observes the translation."""
-    if estimated is None or pose is None or pose.num_inliers < config.min_inliers or config.max_direction_std_deg <= 0:
-        return False
-    position = np.linalg.inv(make_se3(pose.R, pose.t))[:3, 3]
-    across = np.eye(3) - np.outer(position, position) / float(position @ position)
-    variance = float(np.linalg.eigvalsh(across @ estimated.covariance[:3, :3] @ across)[-1])
-    return math.degrees(math.sqrt(max(variance, 0.0))) <= config.max_direction_std_deg
 
 
 def _scaled_two_view(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, T_unit: np.ndarray,
