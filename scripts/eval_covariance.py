@@ -19,8 +19,14 @@ PnP: on the set's depth, metric):
 Sets: ``synthetic`` = the held-out validation seeds of the training renderer at 640x480, the
 resolution users run (`stfm_core.training.validation.validation_pairs`; rooms as in data mix v1 and
 KITTI-like streets, half each; textures from ``--texture-dir``, the training photos);
-``synthetic320`` = the 320x240 procedural rooms of ``stfm eval --dataset synthetic`` (a reference:
-the matcher's shared error in pixels is larger on those small images); ``tum``, ``kitti``.
+``synthetic1280`` = the same held-out seeds rendered at 1280x960, which the matcher downscales to
+640x480: the check of how the errors the covariance assumes grow with the image pixels per matcher
+pixel p (`stfm_core.matchers.matcher_pixel_scale`; 2 there, 1.23 on KITTI): the model's
+``p ** ERROR_SCALE_EXPONENT`` (stfm_core.pose), and, on such a set, two more rows, ``(p^0)`` (the
+errors taken as in the matcher's pixels, the model before it took p into account) and ``(p^1)``
+(errors growing with the downscale); ``synthetic320`` = the 320x240 procedural rooms of ``stfm eval
+--dataset synthetic`` (a reference: the matcher's shared error in pixels is larger on those small
+images); ``tum``, ``kitti``.
 
 For a Gaussian error with the right sigma, median |error| / sigma = 0.674; the target band is
 0.5 - 2. ``--calibrate`` picks the shared-error constants of stfm_core.pose so that the pooled
@@ -50,14 +56,14 @@ from stfm_core.errors import StfmError  # noqa: E402
 from stfm_core.evaluation.readers import open_dataset  # noqa: E402
 from stfm_core.evaluation.types import EvalPair, PoseGT  # noqa: E402
 from stfm_core.geometry import se3_inverse  # noqa: E402
-from stfm_core.matchers import PairMatcher, load_matcher  # noqa: E402
+from stfm_core.matchers import PairMatcher, load_matcher, matcher_pixel_scale  # noqa: E402
 from stfm_core.training.validation import validation_pairs  # noqa: E402
 
 READER_SETS = {"synthetic320": ("synthetic", None), "tum": ("tum-rgbd", "tum-rgbd"),
                "kitti": ("kitti", "kitti-odometry")}
-SETS = ("synthetic", *READER_SETS)
+SYNTHETIC_SIZES = {"synthetic": (640, 480), "synthetic1280": (1280, 960)}
+SETS = (*SYNTHETIC_SIZES, *READER_SETS)
 SYNTHETIC_FAMILIES = ("rooms_v1", "street")
-SYNTHETIC_SIZE = (640, 480)
 GAUSSIAN_MEDIAN_ABS = 0.674
 GROUPS = ("rotation (E)", "translation dir (E)", "rotation (PnP)", "translation metric (PnP)")
 ESSENTIAL_GROUPS, PNP_GROUPS = GROUPS[:2], GROUPS[2:]
@@ -118,47 +124,56 @@ def evaluate_pose(T_est: np.ndarray, covariance: Callable[[], np.ndarray], gt: P
     return out
 
 
-def run_pair(matcher: PairMatcher, pair: EvalPair, ransac_px: float) -> list[dict[str, GroupSample]]:
-    """Essential-matrix (and, with depth, PnP) pose of one pair, evaluated; [] when none."""
+def run_pair(matcher: PairMatcher, pair: EvalPair, ransac_px: float,
+             error_scales: tuple[float, ...]) -> list[list[dict[str, GroupSample]]]:
+    """Essential-matrix (and, with depth, PnP) pose of one pair, evaluated with the covariance at
+    each of ``error_scales`` (stfm_core.pose); per scale, [] when no pose."""
     gt = pair.gt
     assert isinstance(gt, PoseGT)
     result = matcher.match(pair.image0, pair.image1)
     k0 = np.asarray(result.keypoints0, np.float64)
     k1 = np.asarray(result.keypoints1, np.float64)
+    return [_evaluated(k0, k1, gt, pair.depth0, ransac_px, scale) for scale in error_scales]
+
+
+def _evaluated(k0: np.ndarray, k1: np.ndarray, gt: PoseGT, depth0: Optional[np.ndarray], ransac_px: float,
+               error_scale: float) -> list[dict[str, GroupSample]]:
     samples = []
-    est = P.essential_pose(k0, k1, gt.K0, gt.K1, thresh_px=ransac_px)
+    est = P.essential_pose(k0, k1, gt.K0, gt.K1, thresh_px=ransac_px, error_scale=error_scale)
     if est is not None and est.num_inliers >= 15:
         rel, inl = est.relative, est.relative.inliers
         samples.append(evaluate_pose(
-            est.T_1in0, lambda: P.essential_covariance(k0[inl], k1[inl], rel.R, rel.t, gt.K0, gt.K1)[0], gt,
+            est.T_1in0,
+            lambda: P.essential_covariance(k0[inl], k1[inl], rel.R, rel.t, gt.K0, gt.K1, error_scale)[0], gt,
             metric=False))
-    if pair.depth0 is not None:
-        h, w = pair.depth0.shape
+    if depth0 is not None:
+        h, w = depth0.shape
         xi = np.clip(np.round(k0[:, 0]).astype(int), 0, w - 1)
         yi = np.clip(np.round(k0[:, 1]).astype(int), 0, h - 1)
-        depth = pair.depth0[yi, xi]
-        est = P.pnp_pose(k0, k1, depth, gt.K0, gt.K1, thresh_px=ransac_px)
+        depth = depth0[yi, xi]
+        est = P.pnp_pose(k0, k1, depth, gt.K0, gt.K1, thresh_px=ransac_px, error_scale=error_scale)
         if est is not None and est.num_inliers >= 15:
             rel = est.relative
             samples.append(evaluate_pose(
-                est.T_1in0, lambda: P.pnp_covariance(rel, k0, k1, depth, gt.K0, gt.K1)[0], gt, metric=True))
+                est.T_1in0, lambda: P.pnp_covariance(rel, k0, k1, depth, gt.K0, gt.K1, error_scale)[0], gt,
+                metric=True))
     return samples
 
 
-def synthetic_pairs(max_pairs: int, texture_dir: Optional[Path]) -> list[EvalPair]:
-    """The held-out validation pairs at SYNTHETIC_SIZE, max_pairs split over SYNTHETIC_FAMILIES."""
+def synthetic_pairs(max_pairs: int, texture_dir: Optional[Path], size: tuple[int, int]) -> list[EvalPair]:
+    """The held-out validation pairs at ``size`` (W, H), max_pairs split over SYNTHETIC_FAMILIES."""
     per_family = max(1, max_pairs // len(SYNTHETIC_FAMILIES))
     texture = None if texture_dir is None else str(texture_dir)
     return [EvalPair(name=p.name, image0=p.image0, image1=p.image1, gt=PoseGT(K0=p.K0, K1=p.K1, T_0to1=p.T_0to1),
                      depth0=p.depth0, depth1=p.depth1)
             for family in SYNTHETIC_FAMILIES
-            for p in validation_pairs(per_family, *SYNTHETIC_SIZE, texture, family)]
+            for p in validation_pairs(per_family, *size, texture, family)]
 
 
 def set_pairs(name: str, data: Path, max_pairs: int, texture_dir: Optional[Path]) -> Iterator[EvalPair]:
     """Up to max_pairs pairs of one set (evenly spaced for the reader sets)."""
-    if name == "synthetic":
-        yield from synthetic_pairs(max_pairs, texture_dir)
+    if name in SYNTHETIC_SIZES:
+        yield from synthetic_pairs(max_pairs, texture_dir, SYNTHETIC_SIZES[name])
         return
     reader_name, folder = READER_SETS[name]
     reader = open_dataset(reader_name, None if folder is None else data / folder)
@@ -167,13 +182,24 @@ def set_pairs(name: str, data: Path, max_pairs: int, texture_dir: Optional[Path]
         yield reader.load(int(i))
 
 
-def collect(matcher: PairMatcher, pairs: Iterable[EvalPair], ransac_px: float) -> dict[str, list[GroupSample]]:
-    groups: dict[str, list[GroupSample]] = {g: [] for g in GROUPS}
+ERROR_MODELS = ("", " (p^0)", " (p^1)")  # the model's exponent, then 0 and 1: row suffixes
+
+
+def collect(matcher: PairMatcher, pairs: Iterable[EvalPair],
+            ransac_px: float) -> dict[str, dict[str, list[GroupSample]]]:
+    """Per error model (ERROR_MODELS: row suffix) the samples per group; the references p^0, p^1 only
+    when some pair's pixel scale p is not 1."""
+    out: dict[str, dict[str, list[GroupSample]]] = {m: {g: [] for g in GROUPS} for m in ERROR_MODELS}
+    any_scaled = False
     for pair in pairs:
-        for sample in run_pair(matcher, pair, ransac_px):
-            for group, value in sample.items():
-                groups[group].append(value)
-    return groups
+        p = max(matcher_pixel_scale(matcher, pair.image0.shape), matcher_pixel_scale(matcher, pair.image1.shape))
+        any_scaled |= p != 1.0
+        scales = (P.pixel_error_scale(p), 1.0, p) if p != 1.0 else (1.0,)
+        for model, samples in zip(ERROR_MODELS, run_pair(matcher, pair, ransac_px, scales)):
+            for sample in samples:
+                for group, value in sample.items():
+                    out[model][group].append(value)
+    return out if any_scaled else {"": out[""]}
 
 
 def median_ratio(samples: list[GroupSample], systematic: float) -> float:
@@ -227,7 +253,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             start = time.perf_counter()
             pairs = tqdm(list(set_pairs(name, args.data, args.max_pairs, args.texture_dir)), desc=name,
                          unit="pair", file=sys.stderr)
-            results[name] = collect(matcher, pairs, args.ransac_px)
+            for model, groups in collect(matcher, pairs, args.ransac_px).items():
+                results[name + model] = groups
             print(f"# {name}: {time.perf_counter() - start:.0f} s", file=sys.stderr)
     except StfmError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -240,14 +267,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     print(f"median |error| / sigma (Gaussian: {GAUSSIAN_MEDIAN_ABS}; target 0.5-2), "
           f"SYSTEMATIC_SAMPSON_STD = {constants[GROUPS[0]]:.4g} px (E), "
           f"SYSTEMATIC_PIXEL_STD = {constants[GROUPS[-1]]:.4g} px (PnP), "
+          f"errors grow as p ** {P.ERROR_SCALE_EXPONENT:g}, "
           f"weights: {args.weights or 'the embedded student'}")
-    print(f"{'set':<13} " + " ".join(f"{g:>25}" for g in GROUPS))
+    print(f"{'set':<24} " + " ".join(f"{g:>25}" for g in GROUPS))
     for name, groups in results.items():
         cells = []
         for g in GROUPS:
             ratio = median_ratio(groups[g], constants[g])
             cells.append("n/a" if np.isnan(ratio) else f"{ratio:.2f} (n={len(groups[g])})")
-        print(f"{name:<13} " + " ".join(f"{c:>25}" for c in cells))
+        print(f"{name:<24} " + " ".join(f"{c:>25}" for c in cells))
     if args.calibrate:
         print(f"calibrated: SYSTEMATIC_SAMPSON_STD = {constants[GROUPS[0]]:.4f} px, SYSTEMATIC_PIXEL_STD = "
               f"{constants[GROUPS[-1]]:.4f} px (set them in stfm_core/pose.py)")

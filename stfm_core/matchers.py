@@ -5,6 +5,7 @@ Every caller loads its matcher here: the Python API, the ROS node and the bag re
 
     matcher = load_matcher()                     # the embedded student
     result = matcher.match(rgb0, rgb1)           # MatchResult, pixels of the images as given
+    matcher_pixel_scale(matcher, rgb0.shape)     # image pixels per pixel the keypoints are found in
 
 Names (`MATCHER_NAMES`):
 
@@ -27,7 +28,8 @@ import numpy as np
 
 from stfm_core.errors import CheckpointError, InputError
 from stfm_core.matcher import EMBEDDED, Matcher, MatchResult
-from stfm_core.preprocess import check_image
+from stfm_core.preprocess import check_image, network_size
+from stfm_core.settings import MatchSettings
 
 SIFT_RATIO = 0.8
 SIFT_MAX_FEATURES = 8000  # bounds time on the larger images; enough for every shared set
@@ -51,6 +53,20 @@ class PairMatcher(Protocol):
 
     def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
               depth1: Optional[np.ndarray] = None) -> MatchResult: ...
+
+
+def matcher_pixel_scale(matcher: object, image_shape: tuple[int, ...]) -> float:
+    """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in an image
+    of ``image_shape`` (H, W, ...): > 1 when a matcher with match settings (``settings``, a
+    `MatchSettings`: `stfm_core.Matcher` or a wrapper that forwards them) downscales the image to
+    its ``resize_long_side`` / ``max_pixels`` caps; 1 for an image within them and for matchers that work at
+    the image's own size (SIFT, ORB, the peers)."""
+    settings = getattr(matcher, "settings", None)
+    if not isinstance(settings, MatchSettings):
+        return 1.0
+    height, width = image_shape[:2]
+    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side, settings.max_pixels)
+    return max(width, height) / max(working_width, working_height)
 
 
 def sparse_result(kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray) -> MatchResult:

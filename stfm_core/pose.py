@@ -26,6 +26,13 @@ Covariance model (what ``EstimatedPose.covariance`` means):
       the matches with small residuals): the pose errors are larger than the inlier residuals
       explain, and c is what makes them calibrated on the synthetic pairs, so it also carries
       error sources the model does not name.
+    * Both constants and MIN_PIXEL_STD are errors of the matcher at its calibration (a 640x480
+      image matched at its own size). An image the matcher downscales (1280x960 matched at
+      640x480: 2 image pixels per matcher pixel, `stfm_core.matchers.matcher_pixel_scale`) has
+      larger errors in image pixels, but less than 2x larger: the downscaled image is cleaner (each
+      of its pixels averages several), so the matcher localises better in its own pixels. Every
+      function here takes ``error_scale``, which multiplies the three (1: as calibrated);
+      `pixel_error_scale` gives it for a pixel scale, ``pixel_scale ** ERROR_SCALE_EXPONENT``.
     * Published as ROS reads PoseWithCovariance: (x, y, z, rot x, rot y, rot z) of the pose of
       camera 1 in camera 0's frame, position and rotation perturbations about camera 0's axes.
     * Essential matrix (no depth): the translation is a unit direction. Its 3x3 block is the
@@ -58,6 +65,8 @@ __all__ = [
     "SYSTEMATIC_PIXEL_STD",
     "SYSTEMATIC_SAMPSON_STD",
     "MIN_PIXEL_STD",
+    "ERROR_SCALE_EXPONENT",
+    "pixel_error_scale",
     "essential_pose",
     "pnp_pose",
     "pnp_covariance",
@@ -92,6 +101,11 @@ MIN_PIXEL_STD = 0.25
 # error, so they move with its weights: recalibrate after promoting new ones); never on the real sets.
 SYSTEMATIC_PIXEL_STD = 1.87
 SYSTEMATIC_SAMPSON_STD = 2.58
+# How the matcher's errors in image pixels grow with the image pixels per matcher pixel p: as
+# p ** 0.5. Fitted on the held-out synthetic pairs rendered at 1280x960 (p = 2) with the constants
+# above, scripts/eval_covariance.py --sets synthetic,synthetic1280 (median |error| / sigma with p ** 1:
+# 0.37-0.51, too wide; with p ** 0: 0.74-1.02, too tight); checked on KITTI (p = 1.23).
+ERROR_SCALE_EXPONENT = 0.5
 # Cells per side of the matches' extent over which the shared error is binned.
 SHARED_ERROR_CELLS = 40
 # A chi-square with 1 / 2 degrees of freedom has median 0.4549 / 2 ln 2: median(r^2) divided by
@@ -128,17 +142,24 @@ class EstimatedPose:
 
 # ------------------------------------------------------------------------------ noise model
 
-def pixel_variance(residuals: np.ndarray) -> float:
+def pixel_error_scale(pixel_scale: float) -> float:
+    """The ``error_scale`` of this module's functions for an image with ``pixel_scale`` (>= 1) image
+    pixels per pixel of the matcher's working resolution (module docstring)."""
+    return float(pixel_scale) ** ERROR_SCALE_EXPONENT
+
+
+def pixel_variance(residuals: np.ndarray, error_scale: float = 1.0) -> float:
     """Per-axis pixel variance from residuals: (M,) scalar (1-D, e.g. Sampson) or (M, 2)
-    (reprojection), robust (median-based), at least MIN_PIXEL_STD^2."""
+    (reprojection), robust (median-based), at least (MIN_PIXEL_STD * error_scale)^2."""
     r = np.asarray(residuals, np.float64)
+    floor = (MIN_PIXEL_STD * error_scale) ** 2
     if r.size == 0:
-        return MIN_PIXEL_STD**2
+        return floor
     if r.ndim == 1:
         variance = float(np.median(r**2) / MEDIAN_CHI2_1)
     else:
         variance = float(np.median(np.sum(r**2, axis=1)) / MEDIAN_CHI2_2)
-    return max(variance, MIN_PIXEL_STD**2)
+    return max(variance, floor)
 
 
 def parameter_covariance(J: np.ndarray, keypoints: np.ndarray, variance: float,
@@ -286,18 +307,18 @@ def refine_essential(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t: np.
 
 
 def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t: np.ndarray, K0: np.ndarray,
-                         K1: np.ndarray) -> tuple[np.ndarray, float]:
+                         K1: np.ndarray, error_scale: float = 1.0) -> tuple[np.ndarray, float]:
     """((6, 6) published covariance, residual std px) of a unit-translation pose from its inlier
-    matches (N, 2), (N, 2); see the module docstring for the model and the convention."""
+    matches (N, 2), (N, 2); see the module docstring for the model, the convention and ``error_scale``."""
     B = direction_basis(t)
     residuals = sampson_residuals(kpts0, kpts1, R, t, K0, K1)
-    variance = pixel_variance(residuals)
+    variance = pixel_variance(residuals, error_scale)
 
     def perturbed(theta: np.ndarray) -> np.ndarray:
         return sampson_residuals(kpts0, kpts1, *_essential_perturbed(R, t, B, theta), K0, K1)
 
     J = numeric_jacobian(perturbed, 5)
-    theta_covariance = parameter_covariance(J, kpts0, variance, SYSTEMATIC_SAMPSON_STD)
+    theta_covariance = parameter_covariance(J, kpts0, variance, SYSTEMATIC_SAMPSON_STD * error_scale)
     T_1in0 = se3_inverse(make_se3(R, t))
 
     def published(theta: np.ndarray) -> np.ndarray:
@@ -315,17 +336,17 @@ def essential_covariance(kpts0: np.ndarray, kpts1: np.ndarray, R: np.ndarray, t:
 
 
 def essential_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, thresh_px: float = 1.0,
-                   confidence: float = 0.99999) -> Optional[EstimatedPose]:
+                   confidence: float = 0.99999, error_scale: float = 1.0) -> Optional[EstimatedPose]:
     """Unit-translation pose from pixel matches (N, 2), (N, 2) (undistorted) and K0, K1 (3, 3):
     RANSAC essential matrix with the own cheirality check (`geometry.estimate_relative_pose`),
-    Gauss-Newton refinement on the inlier Sampson errors, covariance. None when RANSAC finds
-    no pose or fewer than 6 inliers remain."""
+    Gauss-Newton refinement on the inlier Sampson errors, covariance (``error_scale``: module
+    docstring). None when RANSAC finds no pose or fewer than 6 inliers remain."""
     rough = estimate_relative_pose(kpts0, kpts1, K0, K1, thresh_px=thresh_px, confidence=confidence)
     if rough is None or rough.num_inliers < 6:
         return None
     k0, k1 = np.asarray(kpts0, np.float64)[rough.inliers], np.asarray(kpts1, np.float64)[rough.inliers]
     R, t = refine_essential(k0, k1, rough.R, rough.t, K0, K1)
-    covariance, std = essential_covariance(k0, k1, R, t, K0, K1)
+    covariance, std = essential_covariance(k0, k1, R, t, K0, K1, error_scale)
     return EstimatedPose(RelativePose(R=R, t=t, inliers=rough.inliers), metric=False, covariance=covariance,
                          residual_std_px=std)
 
@@ -362,7 +383,8 @@ def reprojection_jacobian(points1: np.ndarray, K1: np.ndarray) -> tuple[np.ndarr
     return Jp, Jp @ dX
 
 
-def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> tuple[np.ndarray, float]:
+def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray,
+                            error_scale: float = 1.0) -> tuple[np.ndarray, float]:
     """((6, 6) right-perturbation covariance of T_1in0, residual std px) from reprojections.
 
     points1: (M, 3) the matched points in camera-1 coordinates, as the estimated pose puts them;
@@ -373,19 +395,19 @@ def reprojection_covariance(points1: np.ndarray, pixels1: np.ndarray, K1: np.nda
     if len(points1) < 3:
         return np.diag(np.full(6, UNOBSERVED_VARIANCE)), float("nan")
     J = reprojection_jacobian(points1, K1)[1]
-    variance = pixel_variance(project(points1, K1) - pixels1)
-    return parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD), float(np.sqrt(variance))
+    variance = pixel_variance(project(points1, K1) - pixels1, error_scale)
+    return parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD * error_scale), float(np.sqrt(variance))
 
 
-def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray) -> np.ndarray:
+def rotation_covariance(rays1: np.ndarray, pixels1: np.ndarray, K1: np.ndarray, error_scale: float = 1.0) -> np.ndarray:
     """(6, 6) right-perturbation covariance of a rotation-only pose: rays1 (M, 3) the matched
     directions in camera-1 coordinates, pixels1 (M, 2). Translation: UNOBSERVED_VARIANCE."""
     covariance = np.diag(np.full(6, UNOBSERVED_VARIANCE))
     if len(rays1) < 2:
         return covariance
     J = projection_jacobian(rays1, K1) @ _skew_rows(rays1)
-    variance = pixel_variance(project(rays1, K1) - pixels1)
-    covariance[3:, 3:] = parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD)
+    variance = pixel_variance(project(rays1, K1) - pixels1, error_scale)
+    covariance[3:, 3:] = parameter_covariance(J, pixels1, variance, SYSTEMATIC_PIXEL_STD * error_scale)
     return covariance
 
 
@@ -404,27 +426,28 @@ def covariance_in_parent_axes(T_parent_child: np.ndarray, covariance: np.ndarray
 
 
 def pnp_pose(kpts0: np.ndarray, kpts1: np.ndarray, depth_at_kpts0: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-             thresh_px: float = 2.0, confidence: float = 0.9999) -> Optional[EstimatedPose]:
+             thresh_px: float = 2.0, confidence: float = 0.9999, error_scale: float = 1.0) -> Optional[EstimatedPose]:
     """Metric pose by PnP-RANSAC (`geometry.estimate_pose_pnp`) from matches (N, 2), (N, 2)
     (undistorted pixels) and the depth (N,) of image 0 at each match (metres; 0 / NaN = none),
-    with its reprojection covariance in the published convention. None when PnP finds no pose."""
+    with its reprojection covariance in the published convention (``error_scale``: module docstring).
+    None when PnP finds no pose."""
     relative = estimate_pose_pnp(kpts0, kpts1, None, K0, K1, thresh_px=thresh_px, confidence=confidence,
                                  depth_at_kpts0=depth_at_kpts0)
     if relative is None:
         return None
-    covariance, std = pnp_covariance(relative, kpts0, kpts1, depth_at_kpts0, K0, K1)
+    covariance, std = pnp_covariance(relative, kpts0, kpts1, depth_at_kpts0, K0, K1, error_scale)
     return EstimatedPose(relative, metric=True, covariance=covariance, residual_std_px=std)
 
 
 def pnp_covariance(relative: RelativePose, kpts0: np.ndarray, kpts1: np.ndarray, depth_at_kpts0: np.ndarray,
-                   K0: np.ndarray, K1: np.ndarray) -> tuple[np.ndarray, float]:
+                   K0: np.ndarray, K1: np.ndarray, error_scale: float = 1.0) -> tuple[np.ndarray, float]:
     """((6, 6) published covariance, residual std px) of a PnP pose from its inliers among the
     matches (N, 2), (N, 2) with image-0 depths (N,)."""
     k0 = np.asarray(kpts0, np.float64)[relative.inliers]
     z = np.asarray(depth_at_kpts0, np.float64)[relative.inliers]
     rays = np.concatenate([normalize_keypoints(k0, K0), np.ones((len(k0), 1))], axis=1)
     points1 = (rays * z[:, None]) @ relative.R.T + relative.t
-    right, std = reprojection_covariance(points1, np.asarray(kpts1, np.float64)[relative.inliers], K1)
+    right, std = reprojection_covariance(points1, np.asarray(kpts1, np.float64)[relative.inliers], K1, error_scale)
     return covariance_in_parent_axes(se3_inverse(relative.T_0to1), right), std
 
 

@@ -107,7 +107,7 @@ class _TimedMatcher:
     frame twice: against its keyframe, then against the last lost frame), and whether the rotation /
     scale search found any of them in another view (``searched``). Forwards ``settings``
     too, so that the front end scales its pixel thresholds to the matcher's working resolution
-    (`stfm_core.frontend.frontend.matcher_pixel_scale`) as it would for ``inner`` itself."""
+    (`stfm_core.matchers.matcher_pixel_scale`) as it would for ``inner`` itself."""
 
     def __init__(self, inner: PairMatcher) -> None:
         self.inner = inner

@@ -23,8 +23,8 @@ from stfm_core import Matcher
 from stfm_core.camera import CameraModel, CameraModelError
 from stfm_core.errors import InputError
 from stfm_core.matcher import REFINED_ONLY_SHARE, precise_matches
-from stfm_core.matchers import PairMatcher
-from stfm_core.pose import EstimatedPose, essential_pose, pnp_pose
+from stfm_core.matchers import PairMatcher, matcher_pixel_scale
+from stfm_core.pose import EstimatedPose, essential_pose, pixel_error_scale, pnp_pose
 from stfm_core.settings import MatchSettings
 
 from .conversions import depth_to_metres, image_to_matcher_input, stamp_to_ns
@@ -204,8 +204,12 @@ class MatchingPipeline:
         t0 = time.perf_counter()
         kpts0, kpts1 = matches.keypoints0.astype(np.float64), matches.keypoints1.astype(np.float64)
         precise = precise_matches(matches.refined, matches.num_matches, self.settings.refined_only_share)
-        pose, pose_problem = estimate_pose(kpts0[precise], kpts1[precise], matches.decoded, self.settings,
-                                           depth_at_kpts0=None if matches.depth0 is None else matches.depth0[precise])
+        decoded = matches.decoded
+        error_scale = pixel_error_scale(max(matcher_pixel_scale(self.matcher, decoded.image0.shape),
+                                            matcher_pixel_scale(self.matcher, decoded.image1.shape)))
+        pose, pose_problem = estimate_pose(kpts0[precise], kpts1[precise], decoded, self.settings,
+                                           depth_at_kpts0=None if matches.depth0 is None else matches.depth0[precise],
+                                           error_scale=error_scale)
         if pose is not None:  # inliers over every match: the imprecise ones are not
             inliers = np.zeros(matches.num_matches, bool)
             inliers[precise] = pose.relative.inliers
@@ -310,12 +314,14 @@ def sample_depth(depth: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
 
 def estimate_pose(
     kpts0: np.ndarray, kpts1: np.ndarray, decoded: DecodedPair, settings: PipelineSettings,
-    depth_at_kpts0: Optional[np.ndarray] = None,
+    depth_at_kpts0: Optional[np.ndarray] = None, error_scale: float = 1.0,
 ) -> tuple[Optional[PoseEstimate], Optional[Problem]]:
     """Relative pose of the pair from raw-pixel matches (N, 2), (N, 2): undistorted with the
     pair's camera models, then metric by PnP when depth0 is there, else the essential matrix
     (stfm_core.pose, which also gives the covariance); or (None, why not). ``depth_at_kpts0``
-    (N,): depth0 already sampled at kpts0 (the pipeline has it from matching); sampled here if None."""
+    (N,): depth0 already sampled at kpts0 (the pipeline has it from matching); sampled here if None.
+    ``error_scale``: the matcher's keypoint errors relative to their calibration, for the covariance
+    (`stfm_core.pose.pixel_error_scale` of `stfm_core.matchers.matcher_pixel_scale`)."""
     if decoded.camera_problem is not None:
         return None, decoded.camera_problem
     missing = [name for name, K in (("camera_info0", decoded.K0), ("camera_info1", decoded.K1)) if K is None]
@@ -332,10 +338,12 @@ def estimate_pose(
         if depth_at_kpts0 is None:
             depth_at_kpts0 = sample_depth(decoded.depth0, kpts0)
         pose = pnp_pose(undistorted0, undistorted1, depth_at_kpts0, camera0.K, camera1.K,
-                        thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence)
+                        thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence,
+                        error_scale=error_scale)
     else:
         pose = essential_pose(undistorted0, undistorted1, camera0.K, camera1.K,
-                              thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence)
+                              thresh_px=settings.ransac_threshold_px, confidence=settings.ransac_confidence,
+                              error_scale=error_scale)
     method = "PnP" if metric else "essential-matrix"
     if pose is None:
         return None, Problem(ProblemKind.POSE_FAILED, f"no pose: {method} RANSAC found none from {len(kpts0)} matches")

@@ -33,7 +33,6 @@ from stfm_core.frontend import (
     TrackingStatus,
     covariance_in_parent_axes,
 )
-from stfm_core.frontend.frontend import matcher_pixel_scale
 from stfm_core.frontend.motion import backproject, estimate_motion, project, triangulate
 from stfm_core.frontend.uncertainty import (
     DepthErrors,
@@ -43,6 +42,7 @@ from stfm_core.frontend.uncertainty import (
     triangulated_depths,
 )
 from stfm_core.geometry import rotation_angle_deg, se3_inverse
+from stfm_core.matchers import matcher_pixel_scale
 from stfm_core.settings import MatchSettings
 from stfm_ros.conversions import numpy_to_image
 from stfm_ros.frontend_pipeline import FrameMessages, FrontEndPipeline, _TimedMatcher

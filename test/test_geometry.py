@@ -263,6 +263,22 @@ def test_pose_covariance_grows_with_the_shared_error() -> None:
     assert np.all(np.sqrt(np.diag(est.covariance)[3:]) > np.deg2rad(0.005))
 
 
+def test_the_error_scale_multiplies_the_noise_floor_and_the_shared_error() -> None:
+    """On exact matches (residuals below the floor) both parts of the covariance are errors of the
+    matcher, so an error scale s multiplies every variance by s^2 (E and PnP alike); 4 image pixels
+    per matcher pixel give s = 2 (`pixel_error_scale`)."""
+    from stfm_core import pose as P
+
+    X0, p0, p1, _ = _scene(300, seed=2)
+    assert P.pixel_error_scale(4.0) == pytest.approx(2.0) and P.pixel_error_scale(1.0) == 1.0
+    for estimate in (lambda s: P.essential_pose(p0, p1, K, K, 1.0, error_scale=s),
+                     lambda s: P.pnp_pose(p0, p1, X0[:, 2], K, K, 1.0, error_scale=s)):
+        calibrated, doubled = estimate(1.0), estimate(2.0)
+        assert calibrated is not None and doubled is not None
+        assert doubled.residual_std_px == pytest.approx(2 * P.MIN_PIXEL_STD)
+        np.testing.assert_allclose(doubled.covariance[3:, 3:], 4.0 * calibrated.covariance[3:, 3:], rtol=1e-6)
+
+
 TUM_FR2_DESK = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum-rgbd" / "fr2_desk"
 
 

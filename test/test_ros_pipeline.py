@@ -193,6 +193,24 @@ def test_pose_stage_and_published_convention(rendered_pair, metric):
     np.testing.assert_array_equal(covariance, pose.covariance)
 
 
+def test_the_covariance_is_of_errors_in_the_matchers_pixels(student, rendered_pair):
+    """The pipeline's matcher works at 160x120 on the 320x240 pair: 2 image pixels per matcher pixel,
+    so the pose covariance is the one of keypoint errors 2 ** 0.5 times their calibration
+    (`stfm_core.pose.pixel_error_scale`), on the same matches."""
+    k0, k1 = (k.astype(np.float32) for k in true_matches(rendered_pair, noise_px=0.0))
+    decoded = DecodedPair(STAMP, "cam0", rendered_pair.image0, rendered_pair.image1, None, None,
+                          rendered_pair.K0, rendered_pair.K1)
+    matches = PairMatches(STAMP, "cam0", decoded, k0, k1, np.ones(len(k0), np.float32), None, Timings())
+    pose = student.estimate(matches).pose
+    scaled, _ = estimate_pose(k0.astype(np.float64), k1.astype(np.float64), decoded, student.settings,
+                              error_scale=2**0.5)
+    as_calibrated, _ = estimate_pose(k0.astype(np.float64), k1.astype(np.float64), decoded, student.settings)
+    assert pose is not None and scaled is not None and as_calibrated is not None
+    np.testing.assert_allclose(pose.covariance, scaled.covariance)
+    # exact matches: the noise floor and the shared error both grow 2 ** 0.5, the variances 2x
+    np.testing.assert_allclose(pose.covariance[3:, 3:], 2.0 * as_calibrated.covariance[3:, 3:], rtol=1e-6)
+
+
 def test_pose_stage_reports_too_few_inliers(rendered_pair):
     k0, k1 = true_matches(rendered_pair, count=12)
     decoded = DecodedPair(STAMP, "cam0", rendered_pair.image0, rendered_pair.image1, None, None,

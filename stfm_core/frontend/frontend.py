@@ -23,9 +23,9 @@ from stfm_core.frontend.uncertainty import (
 )
 from stfm_core.geometry import first_occurrences, normalize_keypoints, se3_inverse
 from stfm_core.matcher import precise_matches
-from stfm_core.matchers import PairMatcher
-from stfm_core.preprocess import check_depth, check_image, network_size
-from stfm_core.settings import MatchSettings
+from stfm_core.matchers import PairMatcher, matcher_pixel_scale
+from stfm_core.pose import pixel_error_scale
+from stfm_core.preprocess import check_depth, check_image
 
 
 @dataclass(frozen=True)
@@ -100,20 +100,6 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
         raise InputError("K must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
                          f"got {K.tolist()}")
     return K
-
-
-def matcher_pixel_scale(matcher: object, image_shape: tuple[int, ...]) -> float:
-    """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in an image
-    of ``image_shape`` (H, W, ...): > 1 when a matcher with match settings (``settings``, a
-    `MatchSettings`: `stfm_core.Matcher` or a wrapper that forwards them) downscales the image to
-    its ``resize_long_side`` / ``max_pixels`` caps; 1 for an image within them and for matchers that work at
-    the image's own size (SIFT, ORB, the peers)."""
-    settings = getattr(matcher, "settings", None)
-    if not isinstance(settings, MatchSettings):
-        return 1.0
-    height, width = image_shape[:2]
-    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side, settings.max_pixels)
-    return max(width, height) / max(working_width, working_height)
 
 
 class FrontEnd:
@@ -220,7 +206,8 @@ class FrontEnd:
     def _estimate(self, keyframe: _Keyframe, frame: _Frame,
                   matches: _Matches) -> tuple[np.ndarray, np.ndarray, Optional[MotionEstimate]]:
         """Anchor index (N,) of each match, keyframe depth (N,) at its keypoint, and the motion."""
-        cfg = self._pair_config(keyframe, frame)
+        scale = self._pair_scale(keyframe, frame)
+        cfg = self.config.in_image_pixels(scale)
         found = keyframe.anchors.lookup(matches.kpts0, cfg.same_point_px, cfg.carry_radius_px)
         depth0 = sample_depth(keyframe.depth, matches.raw0)
         carried = np.isnan(depth0) & (found >= 0)
@@ -234,15 +221,15 @@ class FrontEnd:
         # Sensor depth is taken as exact (the reprojection model); carried depths are not.
         errors = DepthErrors(variance, factor) if carried.any() else None
         motion = estimate_motion(matches.kpts0, matches.kpts1, depth0, keyframe.frame.K, frame.K,
-                                 keyframe.frame.image.shape[:2], keyframe.has_depth, cfg, errors)
+                                 keyframe.frame.image.shape[:2], keyframe.has_depth, cfg, errors,
+                                 pixel_error_scale(scale))
         return found, depth0, motion
 
-    def _pair_config(self, keyframe: _Keyframe, frame: _Frame) -> FrontEndConfig:
-        """The config with its pixel thresholds in this pair's image pixels (the coarser of its two
-        images, should their sizes differ)."""
-        scale = max(matcher_pixel_scale(self.matcher, keyframe.frame.image.shape),
-                    matcher_pixel_scale(self.matcher, frame.image.shape))
-        return self.config.in_image_pixels(scale)
+    def _pair_scale(self, keyframe: _Keyframe, frame: _Frame) -> float:
+        """Image pixels per matcher pixel of this pair (the coarser of its two images, should their
+        sizes differ): the unit of the config's pixel thresholds and of the matcher's errors."""
+        return max(matcher_pixel_scale(self.matcher, keyframe.frame.image.shape),
+                   matcher_pixel_scale(self.matcher, frame.image.shape))
 
     def _track(self, frame: _Frame) -> FrameResult:
         keyframe = self._keyframe
@@ -344,7 +331,7 @@ class FrontEnd:
         return velocity
 
     def _should_promote(self, keyframe: _Keyframe, frame: _Frame, motion: MotionEstimate) -> bool:
-        cfg = self._pair_config(keyframe, frame)
+        cfg = self.config.in_image_pixels(self._pair_scale(keyframe, frame))
         if not motion.translation_observed or motion.status not in (TrackingStatus.VALID, TrackingStatus.FEW_MATCHES):
             return False
         if not keyframe.has_depth or motion.needs_keyframe:

@@ -160,8 +160,10 @@ class _Problem:
             whitening = self.whitener(T)
         return T
 
-    def covariance(self, T: np.ndarray, factor: Optional[np.ndarray]) -> tuple[np.ndarray, Optional[np.ndarray]]:
-        """(covariance (6, 6), sensitivity (6, r) or None) at T; factor: (M, r) the depths' shared error."""
+    def covariance(self, T: np.ndarray, factor: Optional[np.ndarray],
+                   error_scale: float) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(covariance (6, 6), sensitivity (6, r) or None) at T; factor: (M, r) the depths' shared
+        error; error_scale: the matcher's errors relative to their calibration (`stfm_core.pose`)."""
         whitening = self.whitener(T)
         J = self.jacobian(T, whitening)
         m, s = self.m, self.s
@@ -171,8 +173,8 @@ class _Problem:
         # rows in pixels of noise s: the independent part is (J^T J)^-1 s^2, the shared one in pixels,
         # of the model's std per residual type (`stfm_core.pose`): reprojections, then epipolar
         # distances (1-D across the line, as a Sampson error); read at call time: one home
-        shared_std = np.concatenate([np.full(m, pose.SYSTEMATIC_PIXEL_STD),
-                                     np.full(len(self.free0), pose.SYSTEMATIC_SAMPSON_STD)])
+        shared_std = error_scale * np.concatenate([np.full(m, pose.SYSTEMATIC_PIXEL_STD),
+                                                   np.full(len(self.free0), pose.SYSTEMATIC_SAMPSON_STD)])
         covariance = parameter_covariance(s * rows, np.concatenate([self.observed1, self.free1]), s**2,
                                          shared_std)
         if factor is None or m < 3:
@@ -189,13 +191,14 @@ class _Problem:
 
 def fit_on_all_matches(T_0to1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray,
                        start: np.ndarray, K0: np.ndarray, K1: np.ndarray, depth_errors: Optional[DepthErrors],
-                       reprojection_px: float, epipolar_px: float) -> JointFit:
+                       reprojection_px: float, epipolar_px: float, error_scale: float = 1.0) -> JointFit:
     """Refine the RANSAC PnP pose T_0to1 (4, 4) on N matches (module docstring).
 
     kpts0, kpts1: (N, 2) pixels; depth0: (N,) keyframe depth at kpts0 (NaN / <= 0: none); start:
     (N,) bool, RANSAC's verified matches; depth_errors: of depth0 (None: all exact, e.g. sensor
     depth); reprojection_px, epipolar_px: the verification thresholds (whitened reprojection of a
-    depth-backed match, epipolar distance of any other).
+    depth-backed match, epipolar distance of any other); error_scale: the matcher's errors
+    relative to their calibration (noise floor and shared error, `stfm_core.pose.pixel_error_scale`).
     """
     backed = np.isfinite(depth0) & (depth0 > 0)
     variance = np.zeros(len(kpts0)) if depth_errors is None else np.asarray(depth_errors.variance, np.float64)
@@ -203,7 +206,7 @@ def fit_on_all_matches(T_0to1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
     def fit(with_depth: np.ndarray, on_line: np.ndarray, T: np.ndarray) -> tuple[_Problem, np.ndarray]:
         used = with_depth | on_line
         # The pixel noise from the epipolar distances: unlike reprojections, they hold no depth errors.
-        s = float(np.sqrt(pixel_variance(epipolar_distance_px(kpts0[used], kpts1[used], T, K0, K1))))
+        s = float(np.sqrt(pixel_variance(epipolar_distance_px(kpts0[used], kpts1[used], T, K0, K1), error_scale)))
         problem = _Problem(kpts0, kpts1, depth0, variance, with_depth, on_line, K0, K1, s)
         return problem, problem.solve(T)
 
@@ -227,5 +230,5 @@ def fit_on_all_matches(T_0to1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
     s_fit = s * max(1.0, excess)
     problem = _Problem(kpts0, kpts1, depth0, variance, with_depth, on_line, K0, K1, s_fit)
     factor = None if depth_errors is None else depth_errors.factor[with_depth]
-    covariance, sensitivity = problem.covariance(T, factor)
+    covariance, sensitivity = problem.covariance(T, factor, error_scale)
     return JointFit(T, 0.5 * (covariance + covariance.T), s_fit, sensitivity, with_depth, on_line)

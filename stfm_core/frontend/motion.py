@@ -189,13 +189,15 @@ def _inlier_status(num_inliers: int, config: FrontEndConfig) -> TrackingStatus:
 
 def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                     image0_shape: tuple[int, int], keyframe_has_depth: bool, config: FrontEndConfig,
-                    depth_errors: Optional[DepthErrors] = None) -> Optional[MotionEstimate]:
+                    depth_errors: Optional[DepthErrors] = None, error_scale: float = 1.0) -> Optional[MotionEstimate]:
     """The frame's motion from N keyframe->frame matches, or None when tracking is lost.
 
     kpts0, kpts1: (N, 2) pixels (sorted by ascending confidence); depth0: (N,) keyframe depth at
     kpts0, NaN unknown; image0_shape: keyframe (H, W); keyframe_has_depth: whether the keyframe
     knows any depth (then a two-view translation would be in a different, unknown scale);
-    depth_errors: how uncertain depth0 is (None: exact, as sensor depth is taken).
+    depth_errors: how uncertain depth0 is (None: exact, as sensor depth is taken); error_scale:
+    the matcher's errors relative to their calibration, for every covariance
+    (`stfm_core.pose.pixel_error_scale`; ``config`` is already in image pixels).
 
     * >= ``min_pnp_points`` depth-backed matches: PnP RANSAC (metric, or in the segment's unit),
       then fitted on every match it verifies, each weighted by what it knows
@@ -221,7 +223,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
             start = pose.inliers | (no_depth & (symmetric_epipolar_distance(kpts0, kpts1, pose.T_0to1, K0, K1)
                                                 <= 2.0 * (config.ransac_px / f) ** 2))
             fit = fit_on_all_matches(pose.T_0to1, kpts0, kpts1, depth0, start, K0, K1, depth_errors,
-                                     config.pnp_ransac_px, config.ransac_px)
+                                     config.pnp_ransac_px, config.ransac_px, error_scale)
             # a match whose depth is off is no track: its depth would be carried on
             inliers = fit.with_depth | (fit.on_line & no_depth)
             R = fit.T_0to1[:3, :3]
@@ -233,7 +235,8 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
     # The refined essential-matrix pose (its covariance is of another convention; recomputed below).
-    estimated = essential_pose(kpts0, kpts1, K0, K1, thresh_px=config.ransac_px, confidence=config.ransac_confidence)
+    estimated = essential_pose(kpts0, kpts1, K0, K1, thresh_px=config.ransac_px, confidence=config.ransac_confidence,
+                               error_scale=error_scale)
     pose = None if estimated is None else estimated.relative
     if pose is not None and pose.num_inliers < config.min_matches:
         pose = None  # too few inliers for a two-view pose
@@ -252,7 +255,8 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
         # Matches with a little parallax miss the rotation model but still fit an epipolar
         # geometry (degenerate for the translation, not for verifying matches).
         inliers = rot_inliers | epipolar_inliers(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
-        return _rotation_only(kpts0, kpts1, K0, K1, R, inliers, TrackingStatus.LOW_PARALLAX, parallax, config)
+        return _rotation_only(kpts0, kpts1, K0, K1, R, inliers, TrackingStatus.LOW_PARALLAX, parallax, config,
+                              error_scale)
     if pose is None:
         return None
     status = _inlier_status(pose.num_inliers, config)
@@ -264,7 +268,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
             return scaled
     if keyframe_has_depth or status is not TrackingStatus.VALID:
         return _rotation_only(kpts0, kpts1, K0, K1, pose.R, pose.inliers, TrackingStatus.FEW_MATCHES, parallax,
-                              config)
+                              config, error_scale)
     assert estimated is not None
     covariance = _first_baseline_covariance(estimated.covariance, pose.T_0to1)
     return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
@@ -322,11 +326,12 @@ def _first_baseline_covariance(published: np.ndarray, T_0to1: np.ndarray, scale:
 
 def _rotation_only(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray,
                    inliers: np.ndarray, status: TrackingStatus, parallax: float,
-                   config: FrontEndConfig) -> Optional[MotionEstimate]:
+                   config: FrontEndConfig, error_scale: float) -> Optional[MotionEstimate]:
     if inliers.sum() < config.min_matches:
         return None
     rays = np.concatenate([normalize_keypoints(kpts0[inliers], K0), np.ones((int(inliers.sum()), 1))], axis=1) @ R.T
-    std = float(np.sqrt(pixel_variance(project(rays, K1) - kpts1[inliers])))
+    std = float(np.sqrt(pixel_variance(project(rays, K1) - kpts1[inliers], error_scale)))
     return MotionEstimate(status=status, T_0to1=make_se3(R, np.zeros(3)), inliers=inliers,
-                          covariance=rotation_covariance(rays, kpts1[inliers], K1), translation_observed=False,
+                          covariance=rotation_covariance(rays, kpts1[inliers], K1, error_scale),
+                          translation_observed=False,
                           parallax_px=parallax, pixel_std=std)
