@@ -36,6 +36,7 @@
     frontend_min_matches: 15  # [5..100000]
     frontend_min_inliers: 40  # [0..100000]
     frontend_min_parallax_px: 8.0  # [0..1000]
+    frontend_max_direction_std_deg: 1.5  # [0..90]
     frontend_ransac_px: 1.0  # [0.05..50]
     frontend_pnp_ransac_px: 2.0  # [0.05..50]
     frontend_ransac_confidence: 0.999  # [0.5..1]

@@ -136,6 +136,9 @@ FRONTEND_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("frontend_min_parallax_px", _FRONTEND.min_parallax_px, "frontend: median rotation-compensated "
               "parallax (px) below which a view without depth is LOW_PARALLAX (rotation only); also where a "
               "scale-free segment initialises", float_range=(0.0, 1000.0)),
+    ParamSpec("frontend_max_direction_std_deg", _FRONTEND.max_direction_std_deg, "frontend: below the parallax "
+              "gate, a view whose essential matrix fixes the translation direction within this std (deg) still "
+              "observes its translation (0: the parallax alone decides)", float_range=(0.0, 90.0)),
     ParamSpec("frontend_ransac_px", _FRONTEND.ransac_px, "frontend: inlier threshold (px) of the essential "
               "matrix, homography and epipolar checks", float_range=(0.05, 50.0)),
     ParamSpec("frontend_pnp_ransac_px", _FRONTEND.pnp_ransac_px, "frontend: reprojection inlier threshold (px) "
@@ -150,7 +153,8 @@ FRONTEND_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("frontend_keyframe_min_overlap", _FRONTEND.keyframe_min_overlap, "frontend: a new keyframe when "
               "the inliers fall below this fraction of the most the keyframe had", float_range=(0.0, 1.0)),
     ParamSpec("frontend_keyframe_min_inliers", _FRONTEND.keyframe_min_inliers, "frontend: a new keyframe when "
-              "the inliers fall below this count (keep it well above frontend_min_inliers)",
+              "the inliers, or the PnP inliers with a depth, fall below this count (keep it well above "
+              "frontend_min_inliers)",
               int_range=(0, 100_000, 1)),
     ParamSpec("frontend_keyframe_max_parallax_px", _FRONTEND.keyframe_max_parallax_px, "frontend: a new keyframe "
               "when the median parallax (px) exceeds this", float_range=(0.0, 5000.0)),

@@ -33,7 +33,7 @@ from stfm_core.frontend import (
     TrackingStatus,
     covariance_in_parent_axes,
 )
-from stfm_core.frontend.motion import backproject, estimate_motion, project, triangulate
+from stfm_core.frontend.motion import MotionEstimate, backproject, estimate_motion, project, triangulate
 from stfm_core.frontend.uncertainty import (
     DepthErrors,
     chain_covariance,
@@ -707,6 +707,55 @@ def test_too_few_depths_for_pnp_still_give_a_scaled_pose_and_a_new_keyframe() ->
     assert abs(np.median(lengths) / truth - 1) < 0.03
     ratio = np.std(lengths) / np.sqrt(np.mean(np.square(predicted)))
     assert 1 / 1.5 < ratio < 1.5, f"empirical / predicted sigma {ratio:.2f} (measured 1.29)"
+
+
+def test_pnp_on_few_depths_asks_for_a_keyframe_before_they_run_out() -> None:
+    """PnP on a keyframe whose tracks carry depths (a scale-free segment): with 40 of its 300 verified
+    matches backed by a depth (more than min_pnp_points, fewer than keyframe_min_inliers) the pose is
+    VALID and asks for a keyframe switch, so the tracks get new depths while PnP still works; with 200
+    it does not."""
+    rng = np.random.default_rng(11)
+    points0 = _scene(rng, 300)
+    T = _pose([0.0, 0.02, 0.0], [0.1, 0.0, -0.2])
+    kpts0 = project(points0, K_VGA) + rng.normal(0, 0.3, (300, 2))
+    kpts1 = project(points0 @ T[:3, :3].T + T[:3, 3], K_VGA) + rng.normal(0, 0.3, (300, 2))
+    config = FrontEndConfig()
+    for num_depths, switch in ((40, True), (200, False)):
+        assert config.min_pnp_points < num_depths
+        depth0 = np.full(300, np.nan)
+        depth0[:num_depths] = points0[:num_depths, 2]
+        errors = DepthErrors(np.where(np.isfinite(depth0), 1e-4, 0.0), np.zeros((300, 0)))
+        motion = estimate_motion(kpts0, kpts1, depth0, K_VGA, K_VGA, (480, 640), True, config, errors)
+        assert motion is not None and motion.status is TrackingStatus.VALID and motion.num_inliers > 250
+        assert motion.needs_keyframe is switch, num_depths
+
+
+def test_forward_motion_below_the_parallax_gate_initialises_when_its_direction_is_known() -> None:
+    """A keyframe without depth and 1000 matches (0.3 px noise): 30 cm forward gives a median parallax
+    of 20 px, below a 40 px gate, but an expansion no rotation mimics (direction std 0.8 deg): with
+    max_direction_std_deg 1 the unit translation is taken (VALID, within 3 deg of the truth); with 0 the
+    gate alone decides (LOW_PARALLAX). A 2 cm sideways step (1-3 px), which a rotation nearly mimics
+    (direction std 6-12 deg), stays LOW_PARALLAX."""
+    rng = np.random.default_rng(3)
+    points0 = _scene(rng, 1000)
+    no_depth = np.full(1000, np.nan)
+
+    def motion(T: np.ndarray, max_direction_std_deg: float) -> MotionEstimate:
+        kpts0 = project(points0, K_VGA) + rng.normal(0, 0.3, (1000, 2))
+        kpts1 = project(points0 @ T[:3, :3].T + T[:3, 3], K_VGA) + rng.normal(0, 0.3, (1000, 2))
+        config = FrontEndConfig(min_parallax_px=40.0, max_direction_std_deg=max_direction_std_deg)
+        estimate = estimate_motion(kpts0, kpts1, no_depth, K_VGA, K_VGA, (480, 640), False, config)
+        assert estimate is not None
+        return estimate
+
+    forward, sideways = _pose([0, 0, 0], [0, 0, -0.3]), _pose([0, 0, 0], [-0.02, 0, 0])
+    taken = motion(forward, 1.0)
+    assert taken.status is TrackingStatus.VALID and taken.translation_observed and taken.parallax_px < 40.0
+    t = se3_inverse(taken.T_0to1)[:3, 3]
+    assert np.degrees(np.arccos(t @ [0, 0, 1.0] / np.linalg.norm(t))) < 3.0
+    assert motion(forward, 0.0).status is TrackingStatus.LOW_PARALLAX
+    for max_direction_std_deg in (0.0, 1.0, 2.0):
+        assert motion(sideways, max_direction_std_deg).status is TrackingStatus.LOW_PARALLAX
 
 
 class HalfRefinedMatcher:

@@ -30,6 +30,12 @@ class FrontEndConfig:
             without known depth cannot fix a translation: the frame is LOW_PARALLAX and gets a
             rotation-only pose. In a scale-free segment it is also the parallax at which the
             segment initialises (that frame becomes a keyframe and its tracks are triangulated).
+        max_direction_std_deg: a frame below ``min_parallax_px`` still observes its translation
+            when the essential matrix fixes the translation's direction to within this many
+            degrees (the largest standard deviation across the baseline in its covariance, with
+            at least ``min_inliers`` inliers): forward motion along a street, whose expansion no
+            rotation mimics, is known after a few pixels; a sideways step, which a small rotation
+            nearly mimics, is not (0 = the parallax alone decides).
         ransac_px: inlier threshold (pixels) of the essential-matrix, homography and epipolar
             checks.
         pnp_ransac_px: reprojection inlier threshold (pixels) of PnP.
@@ -39,8 +45,10 @@ class FrontEndConfig:
     Keyframes (a tracked frame becomes the next keyframe when any of these fires):
         keyframe_min_overlap: its inliers fall below this fraction of the most inliers any frame
             had against the current keyframe (the views overlap less and less).
-        keyframe_min_inliers: its inliers fall below this count. Keep it well above min_inliers
-            so that the switch happens while tracking is still VALID.
+        keyframe_min_inliers: its inliers, or those of its PnP inliers that have a depth, fall
+            below this count. Keep it well above min_inliers so that the switch happens while
+            tracking is still VALID, and well above min_pnp_points so that a scale-free segment
+            triangulates new depths before its carried ones run out (then only a rotation is left).
         keyframe_max_parallax_px: its median rotation-compensated parallax exceeds this (wide
             enough for triangulation, before the matcher has to bridge a wide baseline).
 
@@ -80,6 +88,7 @@ class FrontEndConfig:
     same_point_px: float = 0.5
     carry_radius_px: float = 4.0
     min_triangulation_deg: float = 1.0
+    max_direction_std_deg: float = 1.5
 
     def in_image_pixels(self, pixels_per_matcher_pixel: float) -> "FrontEndConfig":
         """A copy with every ``*_px`` threshold multiplied by ``pixels_per_matcher_pixel`` (>= 1: image

@@ -9,6 +9,7 @@ keyframe depths add to a PnP covariance: `stfm_core.frontend.uncertainty`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -20,6 +21,7 @@ from stfm_core.frontend.joint_fit import fit_on_all_matches
 from stfm_core.frontend.types import UNOBSERVED_VARIANCE, TrackingStatus
 from stfm_core.frontend.uncertainty import DepthErrors
 from stfm_core.geometry import (
+    RelativePose,
     backproject,
     estimate_pose_pnp,
     make_se3,
@@ -29,6 +31,7 @@ from stfm_core.geometry import (
     symmetric_epipolar_distance,
 )
 from stfm_core.pose import (
+    EstimatedPose,
     covariance_in_parent_axes,
     essential_pose,
     mark_magnitude_unknown,
@@ -65,8 +68,9 @@ class MotionEstimate:
     parallax_px: float
     pixel_std: float
     sensitivity: Optional[np.ndarray] = None
-    # the keyframe's depth-backed matches no longer support PnP (a two-view pose scaled by the few left):
-    # the frame must become the keyframe, or every later frame would end the same way
+    # the keyframe's depth-backed matches run out (PnP verified fewer than keyframe_min_inliers, or a
+    # two-view pose was scaled by the few left): the frame must become the keyframe while its tracks
+    # can still be given depths, or every later frame would end the same way (rotation only)
     needs_keyframe: bool = False
 
     @property
@@ -203,8 +207,10 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
       then fitted on every match it verifies, each weighted by what it knows
       (`stfm_core.frontend.joint_fit`: a depth-backed match by its reprojection up to its depth's
       uncertainty, any other by its epipolar distance); its covariance includes what the depth
-      errors add (`stfm_core.frontend.uncertainty`).
-    * else, median parallax < ``min_parallax_px``: rotation only (LOW_PARALLAX).
+      errors add (`stfm_core.frontend.uncertainty`); it asks for a new keyframe when fewer than
+      ``keyframe_min_inliers`` of its inliers have a depth.
+    * else, median parallax < ``min_parallax_px`` and the essential matrix's translation direction
+      not known to ``max_direction_std_deg`` (`_direction_known`): rotation only (LOW_PARALLAX).
     * else the essential matrix: on a keyframe without any depth (a segment that has not
       initialised) its unit translation defines the segment's unit, if VALID; on a keyframe with
       depth, a VALID pose is scaled by the depth-backed inliers left (at least
@@ -231,7 +237,8 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
                 status=_inlier_status(int(inliers.sum()), config), T_0to1=fit.T_0to1, inliers=inliers,
                 covariance=fit.covariance, translation_observed=True,
                 parallax_px=float(np.median(rotation_parallax(kpts0[inliers], kpts1[inliers], R, K0, K1))),
-                pixel_std=fit.pixel_std, sensitivity=fit.sensitivity)
+                pixel_std=fit.pixel_std, sensitivity=fit.sensitivity,
+                needs_keyframe=int(fit.with_depth.sum()) < config.keyframe_min_inliers)
 
     rotation = fit_rotation(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
     # The refined essential-matrix pose (its covariance is of another convention; recomputed below).
@@ -251,7 +258,7 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     if pose is not None and rotation_angle_deg(pose.R.T @ R) < MAX_ROTATION_DISAGREEMENT_DEG:
         R = pose.R
     parallax = float(np.median(rotation_parallax(kpts0, kpts1, R, K0, K1)))
-    if parallax < config.min_parallax_px:
+    if parallax < config.min_parallax_px and not _direction_known(estimated, pose, config):
         # Matches with a little parallax miss the rotation model but still fit an epipolar
         # geometry (degenerate for the translation, not for verifying matches).
         inliers = rot_inliers | epipolar_inliers(kpts0, kpts1, K0, K1, config.ransac_px, config.ransac_confidence)
@@ -273,6 +280,20 @@ def estimate_motion(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, K0
     covariance = _first_baseline_covariance(estimated.covariance, pose.T_0to1)
     return MotionEstimate(status=status, T_0to1=pose.T_0to1, inliers=pose.inliers, covariance=covariance,
                           translation_observed=True, parallax_px=parallax, pixel_std=estimated.residual_std_px)
+
+
+def _direction_known(estimated: Optional[EstimatedPose], pose: Optional[RelativePose],
+                     config: FrontEndConfig) -> bool:
+    """Whether the essential matrix fixes the translation's direction to within
+    ``max_direction_std_deg`` (its covariance's largest standard deviation across the baseline)
+    with at least ``min_inliers`` inliers, so that a parallax below ``min_parallax_px`` still
+    observes the translation."""
+    if estimated is None or pose is None or pose.num_inliers < config.min_inliers or config.max_direction_std_deg <= 0:
+        return False
+    position = np.linalg.inv(make_se3(pose.R, pose.t))[:3, 3]
+    across = np.eye(3) - np.outer(position, position) / float(position @ position)
+    variance = float(np.linalg.eigvalsh(across @ estimated.covariance[:3, :3] @ across)[-1])
+    return math.degrees(math.sqrt(max(variance, 0.0))) <= config.max_direction_std_deg
 
 
 def _scaled_two_view(kpts0: np.ndarray, kpts1: np.ndarray, depth0: np.ndarray, T_unit: np.ndarray,
