@@ -4,10 +4,15 @@
     .venv/bin/python scripts/eval_odometry_covariance.py                         # fr2_desk, fr1_xyz, 20 frames
     .venv/bin/python scripts/eval_odometry_covariance.py --sequences fr2_desk --max-frames 20
     .venv/bin/python scripts/eval_odometry_covariance.py --sequences fr2_desk,KITTI_sequence_1 --weights runs/x/model.pt
+    .venv/bin/python scripts/eval_odometry_covariance.py --sequences "" --synthetic room_clip,street_drive@1241x376
 
 Runs `stfm_core.frontend.FrontEnd` with the embedded student (or ``--weights``) over the sequences
 of ``scripts/eval_vo.py`` (read and associated with ground truth by its ``find_sequences``): RGB
-only (scale-free) always, and with depth (metric) where the sequence has depth. Errors are
+only (scale-free) always, and with depth (metric) where the sequence has depth. ``--synthetic``
+adds the held-out synthetic clips of the promotion suite (`stfm_core.training.sequence_validation`,
+validation seeds only: ``room_clip`` at 640x480, ``street_drive`` and ``corridor_walk`` at 1008x304,
+or ``FAMILY@WxH``), ``--clips`` of them per family pooled into one row, RGB only and RGB-D: where
+the real clips are outside the band, these say whether the model or the real data is to blame. Errors are
 right perturbations, as the covariances (`stfm_core.frontend.types`): for an estimate T_hat and the
 ground truth T, ``xi = (R_hat^T (t - t_hat), log(R_hat^T R))`` (translation first, the estimate's
 camera axes), and each axis of xi is divided by the square root of the covariance's diagonal
@@ -41,7 +46,7 @@ import argparse
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Iterable, Optional
 
 import numpy as np
 from tqdm import tqdm
@@ -56,9 +61,13 @@ from stfm_core.evaluation.trajectory import align_trajectory  # noqa: E402
 from stfm_core.frontend import UNOBSERVED_VARIANCE, FrameResult, FrontEnd, FrontEndConfig  # noqa: E402
 from stfm_core.geometry import se3_inverse  # noqa: E402
 from stfm_core.matchers import PairMatcher  # noqa: E402
+from stfm_core.training.sequence_validation import SEQUENCE_FAMILIES, validation_sequences  # noqa: E402
+from stfm_core.training.validation import PROMOTION_SUITE  # noqa: E402
 
 GAUSSIAN_MEDIAN_ABS = 0.674
 DEFAULT_SEQUENCES = "fr2_desk,fr1_xyz"
+# the suite's format of each clip family
+SUITE_SIZES = {family: (width, height) for family, width, height in PROMOTION_SUITE if family in SEQUENCE_FAMILIES}
 
 
 def right_error(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
@@ -106,15 +115,58 @@ class Row:
 
 def run_sequence(sequence: Sequence, matcher: PairMatcher, use_depth: bool) -> tuple[list[FrameResult], np.ndarray]:
     """Front-end results per frame and the ground truth (F, 4, 4) in the first camera's frame."""
+    mode = "metric" if use_depth else "scale-free"
+    frames = tqdm(sequence.frames(), total=sequence.num_frames, desc=f"{sequence.name} {mode}", unit="frame",
+                  leave=False)
+    return run_frames(((f.image, f.stamp, f.K, f.depth, f.T_world_camera) for f in frames), matcher, use_depth)
+
+
+def run_frames(frames: Iterable[tuple[np.ndarray, float, np.ndarray, Optional[np.ndarray], np.ndarray]],
+               matcher: PairMatcher, use_depth: bool) -> tuple[list[FrameResult], np.ndarray]:
+    """The front end over (image, stamp s, K, depth, T_world_camera) frames: results per frame and
+    the ground truth (F, 4, 4) in the first camera's frame."""
     frontend = FrontEnd(matcher, FrontEndConfig())
     results, gt = [], []
-    mode = "metric" if use_depth else "scale-free"
-    for frame in tqdm(sequence.frames(), total=sequence.num_frames, desc=f"{sequence.name} {mode}", unit="frame",
-                      leave=False):
-        results.append(frontend.process(frame.image, frame.stamp, frame.K, depth=frame.depth if use_depth else None))
-        gt.append(frame.T_world_camera)
+    for image, stamp, K, depth, T_world_camera in frames:
+        results.append(frontend.process(image, stamp, K, depth=depth if use_depth else None))
+        gt.append(T_world_camera)
     gt_arr = np.stack(gt)
     return results, np.einsum("ij,fjk->fik", se3_inverse(gt_arr[0]), gt_arr)
+
+
+def synthetic_rows(spec: str, clips: int, texture_dir: Optional[Path], matcher: PairMatcher) -> list[Row]:
+    """One scale-free and one metric row pooling ``clips`` held-out clips of ``FAMILY[@WxH]``."""
+    family, _, size = spec.partition("@")
+    if family not in SUITE_SIZES:
+        raise SystemExit(f"unknown synthetic family {family!r}; known: {', '.join(SUITE_SIZES)}")
+    try:
+        width, height = (int(v) for v in size.split("x")) if size else SUITE_SIZES[family]
+    except ValueError:
+        raise SystemExit(f"--synthetic {spec!r}: the size is WxH, e.g. {family}@1241x376") from None
+    sequences = validation_sequences(clips, width, height, None if texture_dir is None else str(texture_dir), family)
+    rows = []
+    for use_depth in (False, True):
+        mode = "metric" if use_depth else "scale-free"
+        per_clip = [evaluate("", *run_frames(((f.image, f.stamp_s, f.K, f.depth, f.T_world_camera) for f in clip),
+                                             matcher, use_depth))
+                    for clip in tqdm(sequences, desc=f"{spec} {mode}", unit="clip", leave=False)]
+        rows.append(pooled_row(f"synthetic {family} {width}x{height} x{clips}", per_clip))
+    return rows
+
+
+def pooled_row(name: str, rows: list[Row]) -> Row:
+    """The rows of several clips as one: their |error| / sigma values and statuses together."""
+    counts: dict[str, int] = {}
+    for row in rows:
+        for item in row.statuses.split():
+            key, value = item.split("=")
+            counts[key] = counts.get(key, 0) + int(value)
+    alignments = sorted({row.alignment for row in rows})
+    return Row(name, rows[0].mode, sum(r.frames for r in rows), " ".join(f"{k}={v}" for k, v in counts.items()),
+               "/".join(alignments),
+               *(Pooled([v for r in rows for v in getattr(r, cell).rotation],
+                        [v for r in rows for v in getattr(r, cell).position])
+                 for cell in ("relative", "aligned", "anchored")))
 
 
 def segment_units(results: list[FrameResult], gt: np.ndarray) -> dict[int, float]:
@@ -186,6 +238,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--max-frames", type=int, default=20, help="first N frames of each sequence (default 20)")
     parser.add_argument("--weights", type=Path, default=None, help="stfm checkpoint (default: the embedded student)")
     parser.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads")
+    parser.add_argument("--synthetic", default="",
+                        help="comma-separated held-out synthetic clip families, FAMILY or FAMILY@WxH "
+                             f"({', '.join(SUITE_SIZES)}); default none")
+    parser.add_argument("--clips", type=int, default=8, help="held-out clips per synthetic family (default 8)")
+    parser.add_argument("--texture-dir", type=Path, default=Path("../shared/data/train-photos"),
+                        help="training photos for the synthetic clips' textures (as in the suite)")
     args = parser.parse_args(argv)
 
     import cv2
@@ -195,12 +253,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     cv2.setNumThreads(args.threads)
     if args.max_frames < 2:
         raise SystemExit("--max-frames must be >= 2")
-    if not args.data.is_dir():
+    names = [s.strip() for s in args.sequences.split(",") if s.strip()]
+    if names and not args.data.is_dir():
         raise SystemExit(f"no data folder {args.data}")
+    if args.clips < 1:
+        raise SystemExit("--clips must be >= 1")
     matcher = make_matchers(["stfm"], args.weights, {})["stfm"]
-    sequences = find_sequences(args.data, [s.strip() for s in args.sequences.split(",") if s.strip()],
-                               args.max_frames)
+    sequences = find_sequences(args.data, names, args.max_frames) if names else []
     rows = []
+    for spec in (s.strip() for s in args.synthetic.split(",") if s.strip()):
+        rows += synthetic_rows(spec, args.clips, args.texture_dir if args.texture_dir.is_dir() else None, matcher)
     for sequence in sequences:
         if sequence.num_frames < 2:
             print(f"skipping {sequence.name}: {sequence.num_frames} frame(s) with ground truth", file=sys.stderr)
