@@ -438,6 +438,35 @@ def test_thresholds_scale_for_an_image_larger_than_the_working_resolution(small_
     assert downscaled > 0.9 and own_size < 0.75, (downscaled, own_size)
 
 
+class ExactDownscalingMatcher:
+    """The oracle's exact matches, from a matcher whose settings say it works at ``resize_long_side``."""
+
+    def __init__(self, inner: OracleMatcher, resize_long_side: Optional[int]) -> None:
+        self.inner = inner
+        self.settings = MatchSettings(resize_long_side=resize_long_side)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray, depth0: Optional[np.ndarray] = None,
+              depth1: Optional[np.ndarray] = None) -> MatchResult:
+        return self.inner.match(image0, image1)
+
+
+def test_covariances_are_of_errors_in_the_matchers_pixels(small_sequence: list[StereoFrame]) -> None:
+    """The same exact matches and depths (RGB-D), from a matcher working at half the 160x120 size
+    (2 image pixels per matcher pixel) and at its own size: every tracked frame's covariance is
+    that of errors 2 ** 0.5 larger (`stfm_core.pose.pixel_error_scale`): twice the variances. The
+    keyframe rules are off so that both runs keep one keyframe."""
+    config = replace(SMALL, keyframe_min_overlap=0.0, keyframe_min_inliers=0, keyframe_max_parallax_px=1000.0)
+
+    def covariances(resize_long_side: Optional[int]) -> list[np.ndarray]:
+        frontend = FrontEnd(ExactDownscalingMatcher(OracleMatcher(small_sequence), resize_long_side), config)
+        results = run(frontend, small_sequence[:4])[1:]
+        assert all(r.status is TrackingStatus.VALID and r.keyframe_index == 0 for r in results)
+        return [r.covariance for r in results]
+
+    for downscaled, own_size in zip(covariances(80), covariances(160)):
+        np.testing.assert_allclose(downscaled, 2.0 * own_size, rtol=1e-4, atol=1e-15)
+
+
 # ---------------------------------------------------------------------------------------------
 # Camera models and stamps
 
