@@ -192,7 +192,7 @@ def collect(matcher: PairMatcher, pairs: Iterable[EvalPair],
     out: dict[str, dict[str, list[GroupSample]]] = {m: {g: [] for g in GROUPS} for m in ERROR_MODELS}
     any_scaled = False
     for pair in pairs:
-        p = max(matcher_pixel_scale(matcher, pair.image0.shape), matcher_pixel_scale(matcher, pair.image1.shape))
+        p = matcher_pixel_scale(matcher, pair.image0.shape, pair.image1.shape)
         any_scaled |= p != 1.0
         scales = (P.pixel_error_scale(p), 1.0, p) if p != 1.0 else (1.0,)
         for model, samples in zip(ERROR_MODELS, run_pair(matcher, pair, ransac_px, scales)):

@@ -55,18 +55,22 @@ class PairMatcher(Protocol):
               depth1: Optional[np.ndarray] = None) -> MatchResult: ...
 
 
-def matcher_pixel_scale(matcher: object, image_shape: tuple[int, ...]) -> float:
-    """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in an image
-    of ``image_shape`` (H, W, ...): > 1 when a matcher with match settings (``settings``, a
-    `MatchSettings`: `stfm_core.Matcher` or a wrapper that forwards them) downscales the image to
-    its ``resize_long_side`` / ``max_pixels`` caps; 1 for an image within them and for matchers that work at
-    the image's own size (SIFT, ORB, the peers)."""
+def matcher_pixel_scale(matcher: object, *image_shapes: tuple[int, ...]) -> float:
+    """Image pixels per pixel of the resolution at which ``matcher`` localises keypoints in images
+    of ``image_shapes`` (each (H, W, ...); of several, e.g. a pair's two, the coarsest): > 1 when a
+    matcher with match settings (``settings``, a `MatchSettings`: `stfm_core.Matcher` or a wrapper
+    that forwards them) downscales an image to its ``resize_long_side`` / ``max_pixels`` caps; 1 for
+    images within them and for matchers that work at the image's own size (SIFT, ORB, the peers)."""
     settings = getattr(matcher, "settings", None)
     if not isinstance(settings, MatchSettings):
         return 1.0
-    height, width = image_shape[:2]
-    working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side, settings.max_pixels)
-    return max(width, height) / max(working_width, working_height)
+    scale = 1.0
+    for shape in image_shapes:
+        height, width = shape[:2]
+        working_width, working_height, _, _ = network_size(width, height, settings.resize_long_side,
+                                                           settings.max_pixels)
+        scale = max(scale, max(width, height) / max(working_width, working_height))
+    return scale
 
 
 def sparse_result(kpts0: np.ndarray, kpts1: np.ndarray, confidence: np.ndarray) -> MatchResult:

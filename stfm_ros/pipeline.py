@@ -205,8 +205,7 @@ class MatchingPipeline:
         kpts0, kpts1 = matches.keypoints0.astype(np.float64), matches.keypoints1.astype(np.float64)
         precise = precise_matches(matches.refined, matches.num_matches, self.settings.refined_only_share)
         decoded = matches.decoded
-        error_scale = pixel_error_scale(max(matcher_pixel_scale(self.matcher, decoded.image0.shape),
-                                            matcher_pixel_scale(self.matcher, decoded.image1.shape)))
+        error_scale = pixel_error_scale(matcher_pixel_scale(self.matcher, decoded.image0.shape, decoded.image1.shape))
         pose, pose_problem = estimate_pose(kpts0[precise], kpts1[precise], decoded, self.settings,
                                            depth_at_kpts0=None if matches.depth0 is None else matches.depth0[precise],
                                            error_scale=error_scale)

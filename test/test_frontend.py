@@ -392,6 +392,7 @@ def test_pixel_scale_follows_the_matchers_working_resolution(lite_checkpoint: Pa
     assert matcher_pixel_scale(matcher, kitti) == pytest.approx(1241 / 1006)
     matcher.resize_long_side = 640
     assert matcher_pixel_scale(matcher, kitti) == pytest.approx(1241 / 640)
+    assert matcher_pixel_scale(matcher, vga, kitti) == matcher_pixel_scale(matcher, kitti)  # a pair: the coarser
     assert matcher_pixel_scale(_TimedMatcher(matcher), kitti) == matcher_pixel_scale(matcher, kitti)
     assert matcher_pixel_scale(matcher, vga) == matcher_pixel_scale(matcher, small) == 1.0
     assert matcher_pixel_scale(SiftMatcher(), kitti) == matcher_pixel_scale(_TimedMatcher(SiftMatcher()), kitti) == 1.0

@@ -228,8 +228,7 @@ class FrontEnd:
     def _pair_scale(self, keyframe: _Keyframe, frame: _Frame) -> float:
         """Image pixels per matcher pixel of this pair (the coarser of its two images, should their
         sizes differ): the unit of the config's pixel thresholds and of the matcher's errors."""
-        return max(matcher_pixel_scale(self.matcher, keyframe.frame.image.shape),
-                   matcher_pixel_scale(self.matcher, frame.image.shape))
+        return matcher_pixel_scale(self.matcher, keyframe.frame.image.shape, frame.image.shape)
 
     def _track(self, frame: _Frame) -> FrameResult:
         keyframe = self._keyframe

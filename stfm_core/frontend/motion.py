@@ -290,7 +290,7 @@ def _direction_known(estimated: Optional[EstimatedPose], pose: Optional[Relative
     observes the translation."""
     if estimated is None or pose is None or pose.num_inliers < config.min_inliers or config.max_direction_std_deg <= 0:
         return False
-    position = np.linalg.inv(make_se3(pose.R, pose.t))[:3, 3]
+    position = -pose.R.T @ pose.t  # camera 1 in camera 0's frame, the covariance's convention
     across = np.eye(3) - np.outer(position, position) / float(position @ position)
     variance = float(np.linalg.eigvalsh(across @ estimated.covariance[:3, :3] @ across)[-1])
     return math.degrees(math.sqrt(max(variance, 0.0))) <= config.max_direction_std_deg
