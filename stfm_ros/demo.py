@@ -152,10 +152,10 @@ def play(bag: Path, topics: Sequence[str], rate: float, wait_s: float, start_pau
                 time.sleep(delay)
             publishers[conn.id].publish(bytes(raw))
             count += 1
+        publishing_s = time.monotonic() - start_wall  # the pacing, without the wait for the acks below
         for publisher in publishers.values():
             publisher.wait_for_all_acked(Duration(seconds=10))
-        print(f"player: published {count} messages on {len(publishers)} topics in "
-              f"{time.monotonic() - start_wall:.1f} s")
+        print(f"player: published {count} messages on {len(publishers)} topics in {publishing_s:.1f} s")
         return 0
     finally:
         reader.close()

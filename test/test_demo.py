@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import threading
@@ -67,9 +68,11 @@ def test_player_publishes_the_recorded_messages_at_the_recorded_rate(bag, rclpy_
                        (SAMPLE.camera_info[0], "sensor_msgs/msg/CameraInfo")):
         # the recorded bytes, in order (DDS pads a payload to a multiple of 4 bytes: canonical_cdr drops that)
         assert [canonical_cdr(raw, cls) for _, raw in received[topic]] == recorded(bag, topic), topic
-    arrivals = [t for t, _ in received[SAMPLE.image[0]]]
-    assert arrivals[-1] - arrivals[0] >= 0.8 * 2 / FPS  # 3 frames at 4 fps: 0.5 s apart end to end
-    assert "published 6 messages on 2 topics" in player.log()
+    # Paced by the player's own clock: 3 frames at 4 fps are 0.5 s apart end to end. (The listener's
+    # arrival times are not the measure: on a loaded machine its executor can take two callbacks at once.)
+    paced = re.search(r"published 6 messages on 2 topics in ([0-9.]+) s", player.log())
+    assert paced is not None, player.log()
+    assert float(paced.group(1)) >= 0.8 * 2 / FPS
 
 
 def test_player_refuses_a_missing_topic(bag):
