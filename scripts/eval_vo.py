@@ -193,8 +193,8 @@ def score(run: Run) -> Scores:
 
 
 # -- output ----------------------------------------------------------------------------------------
-COLUMNS = [("sequence", "{:<34}"), ("method", "{:<6}"), ("mode", "{:<10}"), ("alignment", "{:<6}"), ("frames", "{:>6}"),
-           ("valid", "{:>5}"),
+COLUMNS = [("sequence", "{:<34}"), ("method", "{:<17}"), ("mode", "{:<10}"), ("alignment", "{:<6}"),
+           ("frames", "{:>6}"), ("valid", "{:>5}"),
            ("few", "{:>4}"), ("low_parallax", "{:>5}"), ("lost", "{:>4}"), ("keyframes", "{:>4}"),
            ("track_length", "{:>6.1f}"), ("ape_m", "{:>8.3f}"), ("rpe_trans_m", "{:>8.3f}"),
            ("rpe_rot_deg", "{:>7.2f}"), ("pair_rot_deg", "{:>7.2f}"), ("pair_trans_deg", "{:>7.2f}"),
