@@ -22,6 +22,7 @@ import numpy as np
 __all__ = [
     "RelativePose",
     "estimate_relative_pose",
+    "find_fundamental",
     "choose_decomposition",
     "triangulated_depths",
     "estimate_pose_pnp",
@@ -156,6 +157,17 @@ def estimate_relative_pose(
             inliers[np.flatnonzero(keep)[ransac_inliers]] = ~behind
             best = RelativePose(R=R, t=t, inliers=inliers)
     return best
+
+
+def find_fundamental(kpts0: np.ndarray, kpts1: np.ndarray, method: int, threshold_px: float, confidence: float,
+                     iterations: int) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
+    """cv2.findFundamentalMat on (N, 2) float64 points -> (F, inlier mask), or (None, None) where there is no
+    geometry: OpenCV's USAC raises (instead of answering None) when every sample is degenerate, e.g. a
+    dozen matches on three rows of the coarse grid, which a turned or shrunk view can give."""
+    try:
+        return cv2.findFundamentalMat(kpts0, kpts1, method, threshold_px, confidence, iterations)
+    except cv2.error:
+        return None, None
 
 
 def choose_decomposition(

@@ -25,6 +25,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .geometry import find_fundamental
 from .preprocess import resize_image
 
 TURNS_DEG = tuple(range(0, 360, 45))
@@ -125,8 +126,8 @@ def consistent_matches(kpts0: np.ndarray, kpts1: np.ndarray, pixel: float) -> in
     a wrong view's matches are many but scattered; a matchable view's agree."""
     if len(kpts0) < 8:
         return 0
-    _, mask = cv2.findFundamentalMat(kpts0.astype(np.float64), kpts1.astype(np.float64), cv2.USAC_DEFAULT,
-                                     pixel, 0.999, 1000)
+    _, mask = find_fundamental(kpts0.astype(np.float64), kpts1.astype(np.float64), cv2.USAC_DEFAULT, pixel, 0.999,
+                               1000)
     return 0 if mask is None else int(mask.sum())
 
 

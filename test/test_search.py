@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from stfm_core.search import FIRST_STAGE, HYPOTHESES, Hypothesis, make_view, second_stage
+from stfm_core.evaluation.estimators import OpenCVEstimator
+from stfm_core.search import FIRST_STAGE, HYPOTHESES, Hypothesis, consistent_matches, make_view, second_stage
 
 
 @pytest.mark.parametrize("turn", [0, 45, 90, 135, 180, 225, 270, 315])
@@ -37,6 +38,22 @@ def test_a_view_shows_the_image_where_to_image_says(turn: int, size: tuple[int, 
     assert view.depth is not None and view.depth.shape == view.image.shape[:2]
     if turn % 90 == 0:  # exact turns: the depth's values are moved, not mixed
         assert set(np.unique(view.depth)) <= set(np.unique(cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)))
+
+
+def test_matches_on_a_few_grid_rows_have_no_geometry_instead_of_an_opencv_error() -> None:
+    """13 matches a held-out synthetic room gave in one of the search's views: image 0's points on three
+    rows of the coarse grid, where every sample of OpenCV's USAC is degenerate and findFundamentalMat
+    raises (it stopped `Matcher.match`); the search counts them as no consistent match, the evaluation's
+    fundamental matrix as none found."""
+    kpts0 = np.array([[240, 272], [256, 272], [240, 256], [304, 272], [256, 256], [304, 256], [288, 272],
+                      [224, 272], [224, 256], [256, 240], [288, 256], [240, 240], [272, 240]], np.float64)
+    kpts1 = np.array([[449.97, 378.07], [479.42, 375.72], [450.99, 347.45], [547.63, 377.32], [485.39, 351.84],
+                      [542.59, 352.88], [520.47, 375.80], [418.30, 376.73], [415.16, 345.22], [481.23, 315.62],
+                      [519.56, 357.97], [448.70, 314.25], [511.68, 317.89]], np.float64)
+    with pytest.raises(cv2.error):  # what OpenCV does with them (if it stops raising, the guard is moot)
+        cv2.findFundamentalMat(kpts0, kpts1, cv2.USAC_DEFAULT, 2.0, 0.999, 1000)
+    assert consistent_matches(kpts0, kpts1, 2.0) == 0
+    assert OpenCVEstimator().fundamental(kpts0, kpts1) is None
 
 
 def test_hypotheses_cover_every_turn_and_zoom_once() -> None:

@@ -11,7 +11,7 @@ from typing import Optional, Protocol
 import cv2
 import numpy as np
 
-from stfm_core.geometry import RelativePose, estimate_relative_pose
+from stfm_core.geometry import RelativePose, estimate_relative_pose, find_fundamental
 
 
 class Estimator(Protocol):
@@ -57,9 +57,7 @@ class OpenCVEstimator:
     def fundamental(self, kpts0: np.ndarray, kpts1: np.ndarray) -> Optional[np.ndarray]:
         if len(kpts0) < 8:
             return None
-        F, _ = cv2.findFundamentalMat(
-            kpts0, kpts1, cv2.USAC_MAGSAC, self.fundamental_thresh_px, 0.99999, 10000
-        )
+        F, _ = find_fundamental(kpts0, kpts1, cv2.USAC_MAGSAC, self.fundamental_thresh_px, 0.99999, 10000)
         return F[:3] if F is not None and F.shape[0] >= 3 else None
 
 
