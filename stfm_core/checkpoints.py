@@ -131,6 +131,10 @@ def normalise_keys(state: Mapping[str, Any], path: Union[str, Path]) -> dict[str
     return out
 
 
+INPUT_CONV = "backbone.conv1.weight"
+DEPTH_ENCODER = "backbone.depth_encoder."
+
+
 def infer_config(state: Mapping[str, Tensor], path: Union[str, Path] = "<state dict>") -> ModelConfig:
     """Architecture from tensor shapes: input channels, widths, layer counts, fine fusion."""
     def shape(key: str) -> tuple[int, ...]:
@@ -140,7 +144,8 @@ def infer_config(state: Mapping[str, Tensor], path: Union[str, Path] = "<state d
         return tuple(state[key].shape)
 
     if "backbone.block_fusion.2.weight" in state:  # XFeat's CNN (stfm_core.model.xfeat): grey in, 3 taken
-        backbone, in_channels = "xfeat", 3
+        # (and a depth channel where the teacher's depth encoder is there)
+        backbone, in_channels = "xfeat", 4 if any(k.startswith(DEPTH_ENCODER) for k in state) else 3
         dims = (shape("backbone.layer1_outconv2.3.weight")[0], shape("backbone.layer1_outconv.weight")[0],
                 shape("backbone.layer3_outconv.weight")[0])
         initial_dim = dims[0]
@@ -178,19 +183,26 @@ def _heads(d_model: int) -> int:
     return 1
 
 
-INPUT_CONV = "backbone.conv1.weight"
 
 
-def with_depth_input(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """An RGB (3-channel) state dict made to fit the RGB-D teacher of the same widths: the first
-    convolution gets a zero kernel for the depth channel, so the teacher starts as exactly the RGB
-    network (same matches) and learns what depth adds (the paper's teacher and student share one
-    architecture)."""
+def with_depth_input(state: Mapping[str, Tensor], teacher_state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """An RGB (3-channel) state dict made to fit the RGB-D teacher of the same widths, whose freshly built
+    state dict is `teacher_state`: a ResNet-FPN's first convolution gets a zero kernel for the depth
+    channel; an XFeat backbone gets the teacher's depth encoder as built (its output convolutions are zero).
+    Either way the teacher starts as exactly the RGB network (same matches) and learns what depth adds (the
+    paper's teacher and student share one architecture)."""
+    out = dict(state)
+    if INPUT_CONV not in state:
+        added = {k: v for k, v in teacher_state.items() if k.startswith(DEPTH_ENCODER) and k not in state}
+        if not added:
+            raise CheckpointError("with_depth_input: neither a ResNet-FPN input convolution nor an XFeat depth "
+                                  "encoder to add")
+        out.update(added)
+        return out
     weight = state[INPUT_CONV]
     if weight.shape[1] != 3:
         raise CheckpointError(f"with_depth_input wants an RGB checkpoint; its first convolution has "
                               f"{weight.shape[1]} input channels")
-    out = dict(state)
     out[INPUT_CONV] = torch.cat([weight, weight.new_zeros(weight.shape[0], 1, *weight.shape[2:])], dim=1)
     return out
 

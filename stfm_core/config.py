@@ -27,7 +27,7 @@ class ModelConfig:
     `temp_bug_fix` (False reproduces the positional encoding the released checkpoints were trained with),
     `concat_coarse_feat`, `dsmax_temperature` (tau of the dual softmax the model was trained with),
     `backbone`: "resnet_fpn" (LoFTR's) or "xfeat" (XFeat's pretrained CNN bottom-up, stfm_core.model.xfeat;
-    RGB or grey only, `initial_dim` unused).
+    `initial_dim` unused; RGB-D through its depth encoder).
 
     `match`: the `MatchSettings` a `Matcher` of this model starts with (stfm_core.settings defines them,
     their ranges and defaults); `replace` and `from_dict` take their names too. The network and the
@@ -53,8 +53,6 @@ class ModelConfig:
             raise InputError(f"in_channels must be 1, 3 or 4, got {self.in_channels}")
         if self.backbone not in BACKBONES:
             raise InputError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
-        if self.backbone == "xfeat" and self.in_channels == 4:
-            raise InputError("the xfeat backbone takes RGB or grey images, not RGB-D (a teacher needs resnet_fpn)")
         if len(self.block_dims) != 3:
             raise InputError(f"block_dims needs three widths, got {self.block_dims}")
         if self.initial_dim != self.block_dims[0]:
@@ -130,13 +128,13 @@ class ModelConfig:
 FULL = ModelConfig()
 SLIM = ModelConfig(coarse_layers=2)
 # Widths chosen by timing (scripts/bench_model.py): 32/64/128 ran at 6.6 pairs/s in fp32; 24/32/96 leaves
-# margin over 10. The embedded teacher keeps 32/64/128 (its checkpoint carries its own config):
-# distillation only needs its coarse scores and fine expectations, which do not depend on widths.
+# margin over 10 (distillation only needs a teacher's coarse scores and fine expectations, which do not depend
+# on widths; the embedded teacher is lite_xfeat with a depth encoder, its checkpoint carries its config).
 LITE = ModelConfig(initial_dim=24, block_dims=(24, 32, 96), coarse_layers=2, coarse_nhead=8,
                    fine_layers=1, fine_nhead=4)
 
 # The lite widths on XFeat's pretrained CNN: the lite student's top-down, transformers and fine stage fit it
-# unchanged (stfm_core.training.xfeat_init builds it from them).
+# unchanged (stfm_core.training.xfeat_init builds it from them); with in_channels=4, the embedded teacher.
 LITE_XFEAT = dataclasses.replace(LITE, backbone="xfeat")
 
 PRESETS: dict[str, ModelConfig] = {"full": FULL, "slim": SLIM, "lite": LITE, "lite_xfeat": LITE_XFEAT}

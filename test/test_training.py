@@ -274,6 +274,15 @@ def test_promote_keeps_the_history_of_every_stage(tmp_path: Path) -> None:
     c = read_file(tmp_path / "c" / "model.pt")["model"]
     for k, v in matcher.model.state_dict().items():
         assert torch.equal(v, c[k]), k
+    # A teacher made from the embedded student descends from it, not from the teacher file it replaces.
+    teacher_dest = tmp_path / "teacher.pt"
+    promote(tmp_path / "b" / "model.pt", teacher_dest)  # an unrelated earlier file there
+    Trainer(TrainConfig(out_dir=str(tmp_path / "t"), max_steps=1, role="teacher", init_checkpoint=str(dest),
+                        **SMALL)).run()
+    teacher_meta = promote(tmp_path / "t" / "model.pt", teacher_dest)
+    inits = [stage.get("init") for stage in teacher_meta["history"]]
+    assert inits == [None, str(dest), str(tmp_path / "b" / "model.pt")] and teacher_meta["role"] == "teacher"
+    assert teacher_meta["cumulative"]["steps"] == 4 + 1 and teacher_meta["cumulative"]["stages"] == 4
 
 
 def test_average_of_a_start_and_its_fine_tunes_is_their_weighted_mean_and_promotes(tmp_path: Path) -> None:

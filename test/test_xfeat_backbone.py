@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from stfm_core import checkpoints
-from stfm_core.config import preset
 from stfm_core.errors import InputError
 from stfm_core.model import STFMNet
 from stfm_core.model.xfeat import PRETRAINED_PREFIXES, XFeatFPN
@@ -95,7 +94,47 @@ def test_freeze_pretrained_trains_everything_but_xfeat(tmp_path: Path) -> None:
                             **SMALL))
 
 
-def test_the_xfeat_backbone_refuses_depth() -> None:
-    with pytest.raises(InputError, match="RGB-D"):
-        preset("lite_xfeat").replace(in_channels=4)
-    assert isinstance(STFMNet(preset("lite_xfeat")).backbone, XFeatFPN)
+def test_a_teacher_on_the_xfeat_backbone_starts_as_its_student_and_trains_only_its_depth_encoder(
+        tmp_path: Path) -> None:
+    """`stfm train teacher --model lite_xfeat --init STUDENT --depth-only`: XFeat's CNN sees the image, the
+    depth encoder adds residuals that start at zero, so the teacher first matches exactly as the student;
+    training moves the depth encoder and nothing else (BatchNorm statistics included), and the saved
+    teacher is recognised as RGB-D from its tensors."""
+    torch.set_num_threads(1)
+    Trainer(TrainConfig(out_dir=str(tmp_path / "student"), max_steps=1, model="lite_xfeat", **SMALL)).run()
+    student_path = tmp_path / "student" / "model.pt"
+    teacher_cfg = {**SMALL, "role": "teacher"}
+    trainer = Trainer(TrainConfig(out_dir=str(tmp_path / "teacher"), max_steps=2, model="lite_xfeat", lr=1e-2,
+                                  init_checkpoint=str(student_path), depth_only=True, **teacher_cfg))
+    net = trainer.net
+    assert isinstance(net.backbone, XFeatFPN) and net.backbone.depth_encoder is not None
+    student_state = checkpoints.read_file(student_path)["model"]
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    encoder = {k for k in before if k.startswith("backbone.depth_encoder.")}
+    assert encoder and set(before) - encoder == set(student_state)
+    assert all(torch.equal(before[k], v) for k, v in student_state.items())
+    student = STFMNet(net.config.replace(in_channels=3))
+    student.load_state_dict(student_state)
+    generator = torch.Generator().manual_seed(3)
+    rgb = torch.rand(2, 3, 120, 160, generator=generator)
+    depth = torch.rand(2, 1, 120, 160, generator=generator) * (torch.rand(2, 1, 120, 160, generator=generator) > 0.2)
+
+    def coarse(model: STFMNet, image: torch.Tensor) -> torch.Tensor:
+        model.eval()
+        with torch.no_grad():
+            return model.backbone.bottom_up(image).coarse
+    # equal up to float rounding (the trainer keeps its net channels_last)
+    torch.testing.assert_close(coarse(net, torch.cat([rgb, depth], 1)), coarse(student, rgb), rtol=0, atol=1e-6)
+    trainer.run()
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in set(before) - encoder)
+    assert not torch.equal(before["backbone.depth_encoder.coarse_out.weight"],
+                           after["backbone.depth_encoder.coarse_out.weight"])
+    assert (coarse(net, torch.cat([rgb, depth], 1)) - coarse(student, rgb)).abs().max() > 1e-4
+    loaded = checkpoints.load_checkpoint(tmp_path / "teacher" / "model.pt")
+    assert loaded.config.is_teacher and loaded.config.backbone == "xfeat"
+    assert checkpoints.infer_config(loaded.state_dict).in_channels == 4
+    for model, init in (("lite", None), ("lite_xfeat", None)):  # no depth encoder; nothing to start from
+        with pytest.raises(InputError, match="depth encoder"):
+            Trainer(TrainConfig(out_dir=str(tmp_path / "plain"), max_steps=1, model=model, depth_only=True,
+                                init_checkpoint=init, **teacher_cfg))

@@ -73,8 +73,9 @@ class STFMNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.backbone: TopDownFPN = (XFeatFPN(config.block_dims) if config.backbone == "xfeat" else
-                                     ResNetFPN(config.in_channels, config.initial_dim, config.block_dims))
+        self.backbone: TopDownFPN = (
+            XFeatFPN(config.block_dims, depth_input=config.in_channels == 4) if config.backbone == "xfeat" else
+            ResNetFPN(config.in_channels, config.initial_dim, config.block_dims))
         self.pos_encoding = SinePositionEncoding(config.d_coarse, config.temp_bug_fix)
         self.loftr_coarse = FeatureTransformer(config.d_coarse, config.coarse_nhead,
                                                ["self", "cross"] * config.coarse_layers)

@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory: last.ckpt (full state), model.pt, log.csv")
     p.add_argument("--teacher", help="teacher checkpoint for distillation (student)")
     p.add_argument("--init", help="fine-tune: start from this checkpoint (same architecture as --model; a teacher "
-                   "may start from an RGB student of the same widths, the depth channel at zero)")
+                   "may start from an RGB student of the same widths, starting with its matches: see --depth-only)")
     p.add_argument("--unimodal", action="store_true", help="student without teacher (ground truth only)")
     p.add_argument("--freeze-bn", action="store_true",
                    help="fine-tune: BatchNorm layers in eval mode (their statistics stay the --init weights')")
@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fine-only", action="store_true",
                    help="fine-tune the sub-pixel refinement only (top-down branch, fine windows, fine transformer); "
                    "what finds the coarse matches stays the --init weights'")
+    p.add_argument("--depth-only", action="store_true",
+                   help="teacher on XFeat's backbone (--model lite_xfeat, --init a student): train only its depth "
+                   "encoder; the RGB network stays the --init weights'")
     p.add_argument("--model", choices=sorted(PRESETS),
                    help="architecture preset (default: the one --init was built as, else lite); lite_xfeat: "
                    "lite on XFeat's CNN (the embedded student's; from a lite student: python -m "
@@ -101,6 +104,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(role=args.role, model=model, out_dir=args.out, teacher_checkpoint=args.teacher,
                        init_checkpoint=args.init, freeze_batchnorm=args.freeze_bn,
                        freeze_pretrained=args.freeze_pretrained, fine_only=args.fine_only,
+                       depth_only=args.depth_only,
                        use_mqd=not args.unimodal, use_attentive=not (args.unimodal or args.no_att),
                        batch_size=args.batch_size, accumulate=args.accumulate, width=args.size[0],
                        height=args.size[1], lr=args.lr, warmup_steps=args.warmup, max_steps=args.steps,

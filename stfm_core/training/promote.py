@@ -1,6 +1,8 @@
-"""Make a run's model.pt the embedded student, keeping the provenance of every training stage.
+"""Make a run's model.pt the embedded student (or, with --dest, teacher), keeping the provenance of every
+training stage.
 
     python -m stfm_core.training.promote runs/ft640v2/model.pt [--dest stfm_core/weights/student_lite.pt]
+    python -m stfm_core.training.promote runs/teacher/model.pt --dest stfm_core/weights/teacher_lite.pt
 
 A fine-tune's meta counts only its own steps; the weights it started from were trained before. The
 embedded file's meta therefore gets `history`: the meta of every earlier stage (oldest first), and
@@ -20,22 +22,33 @@ EMBEDDED_STUDENT = Path(__file__).resolve().parents[1] / "weights" / "student_li
 
 
 def promote(source: Path, dest: Path = EMBEDDED_STUDENT) -> dict:
-    """Write `source`'s weights to `dest` with the stage history of `dest`'s current file; returns the meta."""
+    """Write `source`'s weights to `dest` with the history of the stages it descends from; returns the meta.
+
+    The stages are followed through each meta's `init`. A file that carries its own `history` (an embedded
+    one: `dest` itself for a fine-tune of the embedded weights, or the embedded student a teacher was made
+    from) ends the walk with that history. Where the walk ends at a file that no longer exists (`runs/` may be
+    gone), `dest`'s current history is taken as the earlier past, as a fine-tune of `dest` would have it."""
     new = checkpoints.read_file(source)
-    old_meta = dict(checkpoints.read_file(dest)["meta"]) if dest.exists() else {}
-    history = list(old_meta.pop("history", []))
-    old_meta.pop("cumulative", None)
-    if old_meta:
-        history.append(old_meta)
     meta = dict(new["meta"])
-    # Stages between the embedded weights and this run (a fine-tune of a fine-tune): follow `init`.
     between: list[dict] = []
+    earlier: Optional[list[dict]] = None
     init = meta.get("init")
-    while init and Path(init).resolve() != dest.resolve() and Path(init).exists() and len(between) < 20:
+    while init and Path(init).exists() and len(between) < 20:
         stage = dict(checkpoints.read_file(init)["meta"])
+        stage.pop("cumulative", None)
+        if "history" in stage or Path(init).resolve() == dest.resolve():
+            earlier = list(stage.pop("history", []))
+            between.insert(0, stage)
+            break
         between.insert(0, stage)
         init = stage.get("init")
-    history += between
+    if earlier is None:
+        old_meta = dict(checkpoints.read_file(dest)["meta"]) if dest.exists() else {}
+        earlier = list(old_meta.pop("history", []))
+        old_meta.pop("cumulative", None)
+        if old_meta:
+            earlier.append(old_meta)
+    history = earlier + between
     stages = history + [meta]
     meta["history"] = history
     meta["cumulative"] = {"stages": len(stages),

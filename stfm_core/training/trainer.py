@@ -63,6 +63,9 @@ class TrainConfig:
     # (no gradient, BatchNorm in eval mode), so the matches found are exactly theirs and only their
     # sub-pixel refinement (top-down branch, fine windows, fine transformer) is trained.
     fine_only: bool = False
+    # Teacher on XFeat's backbone: only its depth encoder trains; the RGB network stays the --init student's
+    # (no gradient, BatchNorm in eval mode), so the teacher is the student plus what depth adds to its maps.
+    depth_only: bool = False
     use_mqd: bool = True
     use_attentive: bool = True
     batch_size: int = 4  # per process and per accumulation step
@@ -176,7 +179,7 @@ class Trainer:
             loaded = checkpoints.load_checkpoint(cfg.init_checkpoint)
             state = loaded.state_dict
             if model_cfg.in_channels == 4 and loaded.config.in_channels == 3:
-                state = checkpoints.with_depth_input(state)  # a teacher at the student's widths
+                state = checkpoints.with_depth_input(state, self.net.state_dict())  # teacher of the student's widths
             checkpoints.load_into(self.net, state, cfg.init_checkpoint)
         self.frozen_modules = self._frozen_modules()
         for module in self.frozen_modules:
@@ -202,6 +205,14 @@ class Trainer:
                 device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def _frozen_modules(self) -> list[torch.nn.Module]:
+        if self.cfg.depth_only:
+            encoder = getattr(self.net.backbone, "depth_encoder", None)
+            if encoder is None or not self.cfg.init_checkpoint:
+                raise InputError("--depth-only trains the depth encoder of a teacher on XFeat's backbone: "
+                                 "give --init and --model lite_xfeat")
+            backbone = self.net.backbone
+            return ([module for name, module in self.net.named_children() if module is not backbone]
+                    + [module for module in backbone.children() if module is not encoder])
         if self.cfg.fine_only:
             if not self.cfg.init_checkpoint:
                 raise InputError("--fine-only trains the refinement of an existing model's matches: give --init")
