@@ -183,8 +183,6 @@ def _heads(d_model: int) -> int:
     return 1
 
 
-
-
 def with_depth_input(state: Mapping[str, Tensor], teacher_state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """An RGB (3-channel) state dict made to fit the RGB-D teacher of the same widths, whose freshly built
     state dict is `teacher_state`: a ResNet-FPN's first convolution gets a zero kernel for the depth
