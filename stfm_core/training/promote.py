@@ -36,11 +36,12 @@ def promote(source: Path, dest: Path = EMBEDDED_STUDENT) -> dict:
     while init and Path(init).exists() and len(between) < 20:
         stage = dict(checkpoints.read_file(init)["meta"])
         stage.pop("cumulative", None)
-        if "history" in stage or Path(init).resolve() == dest.resolve():
-            earlier = list(stage.pop("history", []))
-            between.insert(0, stage)
-            break
+        embedded = "history" in stage or Path(init).resolve() == dest.resolve()
+        its_past = list(stage.pop("history", []))
         between.insert(0, stage)
+        if embedded:
+            earlier = its_past
+            break
         init = stage.get("init")
     if earlier is None:
         old_meta = dict(checkpoints.read_file(dest)["meta"]) if dest.exists() else {}
