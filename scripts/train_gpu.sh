@@ -26,8 +26,9 @@ TEX=()
 [ -d "$PHOTOS" ] && TEX=(--texture-dir "$PHOTOS")
 WORKERS=$(( $(nproc) / GPUS - 1 ))
 [ "$WORKERS" -lt 1 ] && WORKERS=1
-# Ground-truth supervision only: the embedded teacher was trained at 320x240 on rooms (before the fp32
-# fix of the fine level) and has not seen streets, rotations or scale changes (see the model card).
+# Ground-truth supervision only: the embedded teacher is this student plus a depth encoder trained alone
+# (model card, seventeenth session); its coarse distributions are within a KL of ~1e-3 of the student's,
+# so distilling from it would teach the student itself.
 "$PY" -m torch.distributed.run --standalone --nproc_per_node "$GPUS" -m stfm_core.cli train student \
   --model "$MODEL" --unimodal --init "$INIT" --out "$OUT" --size 640 480 --size-cycle 640x480 1008x304 --data-mix v1+v2 --batch-size 8 --workers "$WORKERS" \
   --lr 4e-4 --warmup 100 --steps 20000 --minutes "$MINUTES" --checkpoint-minutes 2 --val-every 1000 \
