@@ -8,7 +8,6 @@ from typing import Sequence
 import cv2
 import numpy as np
 import pytest
-import torch
 
 import stfm_core.frontend
 import stfm_core.pose
@@ -25,8 +24,7 @@ from stfm_core.geometry import rotation_angle_deg, se3_inverse
 
 
 @pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
+def _one_thread() -> None:  # OpenCV's RANSAC and PnP; nothing here runs torch
     cv2.setNumThreads(1)
 
 
