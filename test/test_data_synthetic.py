@@ -355,6 +355,21 @@ def _photo_dir(tmp_path: Path) -> Path:
     return tmp_path
 
 
+def _depth_warp(pair: RGBDPair) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 2) pixels of image 0 with depth, where depth and pose carry them in image 1, and whether they land
+    there. Depth is float32: metres to ~1e-7 relative, a few 1e-5 px after the warp for the points that land
+    in image 1 (one that projects near view 1's horizon loses that relative precision far outside)."""
+    ys, xs = np.nonzero(pair.depth0 > 0)
+    z = pair.depth0[ys, xs].astype(np.float64)
+    K = pair.K0
+    X0 = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    p1 = (X0 @ pair.T_0to1[:3, :3].T + pair.T_0to1[:3, 3]) @ pair.K1.T
+    by_depth = p1[:, :2] / p1[:, 2:]
+    h, w = pair.depth1.shape
+    inside = (p1[:, 2] > 0) & np.all((by_depth > -1) & (by_depth < [w, h]), axis=1)
+    return np.stack([xs, ys], axis=1).astype(np.float64), by_depth, inside
+
+
 @pytest.mark.parametrize("kind, roll_above, scale_below, scale_above",
                          [("wide", 15, 0.75, 1.35), ("turned", 90, 0.6, 1.7)])
 def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(
@@ -365,18 +380,9 @@ def test_wide_photo_planes_are_exact_homographies_with_scale_and_rotation(
     for seed in range(8):
         pair = planes.render_pair(seed, kind)
         H0, H1 = planes.homographies(seed, kind)
-        H_0to1 = H1 @ np.linalg.inv(H0)
-        ys, xs = np.nonzero(pair.depth0 > 0)
-        z = pair.depth0[ys, xs].astype(np.float64)
-        K = pair.K0
-        X0 = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        p1 = (X0 @ pair.T_0to1[:3, :3].T + pair.T_0to1[:3, 3]) @ pair.K1.T
-        by_depth = p1[:, :2] / p1[:, 2:]
-        h = np.stack([xs, ys, np.ones_like(xs)], axis=1) @ H_0to1.T
+        points0, by_depth, inside = _depth_warp(pair)
+        h = np.concatenate([points0, np.ones((len(points0), 1))], axis=1) @ (H1 @ np.linalg.inv(H0)).T
         by_homography = h[:, :2] / h[:, 2:]
-        # depth is float32: metres to ~1e-7 relative, a few 1e-5 px after the warp (for the points that
-        # land in image 1: one that projects near view 1's horizon loses that relative precision far outside)
-        inside = (p1[:, 2] > 0) & np.all((by_depth > -1) & (by_depth < [160, 120]), axis=1)
         assert inside.sum() > 200 and np.abs(by_depth - by_homography)[inside].max() < 1e-3, pair.name
         warp = _pair_reprojection(pair)
         assert len(warp.rel_error) > 200 and np.median(np.abs(warp.rel_error)) < 1e-4
@@ -418,6 +424,22 @@ def test_corridor_pairs_have_exact_depth() -> None:
     warp = _pair_reprojection(pair)
     visible = ~warp.occluded
     assert np.median(np.abs(warp.rel_error[visible])) < 1e-4 and warp.see_through.mean() < 0.01
+
+
+@pytest.mark.parametrize("family", ["photo_planes_v1", "photo_planes", "photo_planes_wide"])
+def test_mixture_plane_homography_is_the_rendered_pairs_warp(tmp_path: Path, family: str) -> None:
+    """The validation's homography rows score against TrainingMixture.plane_homography: it must be the
+    warp of exactly the pair render_family draws (appearance changes included, which move no pixel)."""
+    from stfm_core.data.mixture import TrainingMixture
+    from stfm_core.geometry import warp_points_homography
+    mixture = TrainingMixture((160, 120), str(_photo_dir(tmp_path)), "v2")
+    for seed in (1_000_000, 1_000_003):
+        pair = mixture.render_family(family, seed)
+        points0, by_depth, inside = _depth_warp(pair)
+        by_homography = warp_points_homography(points0, mixture.plane_homography(family, seed))
+        assert inside.sum() > 200 and np.abs(by_depth - by_homography)[inside].max() < 1e-3, pair.name
+    with pytest.raises(ValueError, match="photo-plane"):
+        mixture.plane_homography("street", 1_000_000)
 
 
 def test_rooms_with_in_plane_rotation_keep_exact_geometry() -> None:

@@ -213,10 +213,35 @@ def test_validate_command_compares_checkpoints_and_refuses_bad_ones(tmp_path: Pa
         assert refused.stdout == ""
 
 
+def test_validation_scores_photo_planes_by_homography_where_pose_is_ambiguous(tmp_path: Path) -> None:
+    """The embedded student on near-frontal photo planes: almost every match is right (epipolar precision),
+    the homography from them is within a few pixels (the protocol of the real planar sets), while the pose
+    AUC stays far lower: a plane's essential matrix has two solutions, which is why plane families get a
+    homography row in the suite."""
+    from stfm_core import checkpoints
+    from stfm_core.model import STFMNet
+    from stfm_core.training.promote import EMBEDDED_STUDENT
+    from stfm_core.training.validation import validate
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    for k in range(2):  # smooth random colour fields, as in the suite's test below
+        field = cv2.resize(rng.integers(0, 256, (24, 32, 3), dtype=np.uint8), (640, 480), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(tmp_path / f"{k}.png"), field)
+    loaded = checkpoints.load_checkpoint(EMBEDDED_STUDENT)
+    net = STFMNet(loaded.config)
+    checkpoints.load_into(net, loaded.state_dict, EMBEDDED_STUDENT)
+    r = validate(net, 3, 320, 240, str(tmp_path), torch.device("cpu"), "photo_planes_v1")
+    assert r["val_precision"] > 90 and r["val_hauc5"] > 80
+    assert r["val_hauc3"] <= r["val_hauc5"] <= r["val_hauc10"]
+    assert r["val_auc10"] < r["val_hauc5"] - 30
+    rooms = validate(net, 1, 320, 240, str(tmp_path), torch.device("cpu"), "rooms_v1")
+    assert "val_hauc5" not in rooms  # no homography for a scene in depth
+
+
 def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path: Path) -> None:
-    """`--suite`: every pair family at 640x480 plus streets and corridors at 1008x304, the clips through the
-    front end, and the rule's verdict for each candidate against the first checkpoint (nowhere more than 3
-    points behind at AUC@10)."""
+    """`--suite`: every pair family at 640x480 (the photo planes also by the homography protocol) plus streets
+    and corridors at 1008x304, the clips through the front end, and the rule's verdict for each candidate
+    against the first checkpoint (nowhere more than 3 points behind at AUC@10, homography rows at 5 px)."""
     from stfm_core.training.validate import promotion_verdicts
     from stfm_core.training.validation import PROMOTION_SUITE
     verdicts = promotion_verdicts({"base": [50.0, 60.0], "close": [47.5, 70.0], "worse": [46.0, 90.0]},
@@ -241,8 +266,13 @@ def test_promotion_suite_judges_candidates_against_the_first_checkpoint(tmp_path
     out = subprocess.run([*command, "--texture-dir", str(photos)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith("| a |") or line.startswith("| b |")]
-    assert len(rows) == 2 * len(PROMOTION_SUITE) == 20
+    # every entry of the suite a row, and the two photo-plane families a second one: the homography protocol
+    assert len(rows) == 2 * (len(PROMOTION_SUITE) + 2) == 26
     assert "| a | street | 1008x304 | 1 |" in out.stdout
+    for planes in ("photo_planes_v1", "photo_planes_wide"):
+        row = next(line for line in rows if f"| a | {planes} H | 640x480 | 1 |" in line)
+        h_auc3, h_auc5, h_auc10 = (float(x) for x in row.strip("| ").split("|")[4:7])
+        assert 0 <= h_auc3 <= h_auc5 <= h_auc10 <= 100, row
     for clip in ("room_clip | 640x480", "street_drive | 1008x304", "corridor_walk | 1008x304"):
         row = next(line for line in rows if f"| a | {clip} | 1 |" in line)
         auc5, auc10, auc20, valid, matches = (float(x) for x in row.strip("| ").split("|")[4:9])

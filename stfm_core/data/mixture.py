@@ -111,5 +111,15 @@ class TrainingMixture:
     def render_pair(self, seed: int) -> RGBDPair:
         return self.render_family(self.family(seed), seed)
 
+    def plane_homography(self, family: str, seed: int) -> np.ndarray:
+        """(3, 3) exact H_0to1 (image-0 -> image-1 pixels) of ``render_family(family, seed)`` for a photo-plane
+        family (the appearance changes are photometric, so they leave it alone)."""
+        if not family.startswith("photo_planes"):
+            raise ValueError(f"{family!r} is not a photo-plane family")
+        wide = family in ("photo_planes_wide", "photo_planes_turned")
+        kind = family.removeprefix("photo_planes_") if wide else "mild"
+        H0, H1 = self._generator(family).homographies(seed, kind)
+        return H1 @ np.linalg.inv(H0)
+
 
 __all__ = ["FAMILIES", "MIXES", "TrainingMixture"]

@@ -19,7 +19,17 @@ from ..errors import StfmError
 from ..model import STFMNet
 from ..settings import REFINEMENTS
 from .sequence_validation import SEQUENCE_FAMILIES, SEQUENCE_FRAMES, validate_sequences
-from .validation import EXTRA_FAMILIES, PROMOTION_MAX_LOSS, PROMOTION_SUITE, VALIDATION_FAMILIES, validate
+from .validation import (
+    EXTRA_FAMILIES,
+    PROMOTION_MAX_LOSS,
+    PROMOTION_SUITE,
+    VALIDATION_FAMILIES,
+    is_plane_family,
+    validate,
+)
+
+# the label of a plane family's second row, scored as the real homography sets are (validation.validate)
+HOMOGRAPHY_ROW = "H"
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -101,16 +111,29 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f"| {name} | {family} | {width}x{height} | {count} | {r['val_auc5']:.1f} | "
                   f"{r['val_auc10']:.1f} | {r['val_auc20']:.1f} | {share:.1f} | {r['val_matches']:.0f} | "
                   f"{searched} |", flush=True)
+            if "val_hauc5" in r:  # a plane family: its homography row, which the rule counts at 5 px
+                auc10[name].append(r["val_hauc5"])
+                print(f"| {name} | {family} {HOMOGRAPHY_ROW} | {width}x{height} | {count} | {r['val_hauc3']:.1f} | "
+                      f"{r['val_hauc5']:.1f} | {r['val_hauc10']:.1f} | {share:.1f} | {r['val_matches']:.0f} | "
+                      f"{searched} |", flush=True)
+    if any(is_plane_family(family) for family, _, _ in runs):
+        print(f"(rows `{HOMOGRAPHY_ROW}`: homography AUC of the mean corner error at 3 / 5 / 10 px in the three "
+              "AUC columns; the others: pose AUC at 5 / 10 / 20 degrees)")
     if args.suite and len(networks) > 1:
-        print(promotion_verdicts(auc10, [f"{family} {w}x{h}" for family, w, h in runs]))
+        labels = [label for family, w, h in runs
+                  for label in ([f"{family} {w}x{h}"] + ([f"{family} {HOMOGRAPHY_ROW} {w}x{h}"]
+                                                        if is_plane_family(family) else []))]
+        print(promotion_verdicts(auc10, labels))
     return 0
 
 
 def promotion_verdicts(auc10: dict[str, list[float]], labels: list[str]) -> str:
     """The promotion rule per candidate against the first (baseline) checkpoint: nowhere more than
-    PROMOTION_MAX_LOSS points behind at AUC@10, and the mean AUC@10 of the suite beside the baseline's."""
+    PROMOTION_MAX_LOSS points behind at the middle AUC (pose 10 degrees, homography rows 5 px), and the
+    mean of those over the suite beside the baseline's."""
     (base_name, base), *candidates = auc10.items()
-    lines = [f"promotion rule: nowhere more than {PROMOTION_MAX_LOSS:g} points behind {base_name} at AUC@10"]
+    lines = [f"promotion rule: nowhere more than {PROMOTION_MAX_LOSS:g} points behind {base_name} at AUC@10 "
+             "(homography rows: AUC@5 px)"]
     for name, values in candidates:
         deltas = [v - b for v, b in zip(values, base)]
         worst = min(range(len(deltas)), key=deltas.__getitem__)

@@ -12,11 +12,21 @@ import torch
 from tqdm import tqdm
 
 from ..data.sample import RGBDPair
-from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
+from ..evaluation.estimators import OpenCVEstimator
+from ..evaluation.protocols import HOMOGRAPHY_AUC_THRESHOLDS_PX, HOMOGRAPHY_TOP_MATCHES
+from ..geometry import (
+    estimate_relative_pose,
+    homography_corner_error,
+    pose_auc,
+    relative_pose_error,
+    symmetric_epipolar_distance,
+)
 from ..matcher import Matcher
 from ..model import STFMNet
 
-VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_wide", "street", "corridor")
+# photo_planes_v1: the mild photo planes of mix v1 (no appearance changes), a quarter of the v1+v2 training
+# pairs; planes seen from near-frontal views ask for sub-pixel precision more than for wide-baseline recall.
+VALIDATION_FAMILIES = ("rooms_v1", "rooms", "photo_planes_v1", "photo_planes_wide", "street", "corridor")
 # Families outside the promotion suite: photo planes turned by any angle and zoomed 1/3-3x, beyond the
 # training data, for the rotation / scale search (stfm_core.search).
 EXTRA_FAMILIES = ("photo_planes_turned",)
@@ -44,23 +54,51 @@ def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[
     return tuple(mixture.render_family(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
 
 
+@lru_cache(maxsize=8)
+def validation_homographies(count: int, width: int, height: int, texture_dir: Optional[str],
+                            family: str) -> tuple[np.ndarray, ...]:
+    """The exact H_0to1 of each of ``validation_pairs(...)`` for a photo-plane family."""
+    from ..data.mixture import TrainingMixture
+    from ..data.synthetic import VALIDATION_SEEDS
+    mixture = TrainingMixture((width, height), texture_dir, "v2")
+    return tuple(mixture.plane_homography(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
+
+
+def is_plane_family(family: str) -> bool:
+    """Photo planes have an exact homography: validate() also scores them as the homography sets are."""
+    return family.startswith("photo_planes")
+
+
 @torch.no_grad()
 def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Optional[str],
              device: torch.device, family: str = "rooms_v1", progress: Optional[str] = None) -> dict[str, float]:
     """Match `count` held-out pairs through `Matcher` with the network's default settings (`refine` and the
     rotation / scale search included); AUC in percent, and how many pairs the search matched in another
-    view. With `progress`, a progress bar of that name on stderr."""
+    view. With `progress`, a progress bar of that name on stderr.
+
+    Photo-plane families also get the homography protocol of the real planar sets (`stfm eval`'s
+    HomographyProtocol: RANSAC H from the 1000 most confident matches, AUC of the mean corner error at
+    3 / 5 / 10 px, ``val_hauc*``): relative pose is ambiguous for a plane seen near head-on (the
+    essential matrix of a planar scene has two solutions), so the pose AUC there says little about
+    sub-pixel precision."""
     was_training = net.training
     matcher = Matcher(net.config, _model=net, device=device)
-    errors, precisions, counts, searched = [], [], [], 0
+    errors, precisions, counts, searched, corner_errors = [], [], [], 0, []
     pairs = validation_pairs(count, width, height, texture_dir, family)
-    for pair in tqdm(pairs, desc=progress, unit="pair", file=sys.stderr, leave=False, disable=progress is None):
+    homographies = validation_homographies(count, width, height, texture_dir, family) if is_plane_family(family) else ()
+    for k, pair in enumerate(tqdm(pairs, desc=progress, unit="pair", file=sys.stderr, leave=False,
+                                  disable=progress is None)):
         result = matcher.match(pair.image0, pair.image1, pair.depth0, pair.depth1)
         searched += result.searched is not None
         k0, k1 = result.keypoints0.astype(np.float64), result.keypoints1.astype(np.float64)
         counts.append(len(k0))
         dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
         precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
+        if homographies:
+            top = np.argsort(-result.confidence, kind="stable")[:HOMOGRAPHY_TOP_MATCHES]
+            H = OpenCVEstimator().homography(k0[top], k1[top])
+            corner = homography_corner_error(H, homographies[k], width, height) if H is not None else np.inf
+            corner_errors.append(corner if np.isfinite(corner) else np.inf)
         pose = estimate_relative_pose(k0, k1, pair.K0, pair.K1)
         if pose is None:
             errors.append(np.inf)
@@ -70,6 +108,10 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
     net.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # (as in Matcher)
     net.train(was_training)
     auc = pose_auc(errors, (5, 10, 20))
-    return {"val_auc5": 100 * auc[5], "val_auc10": 100 * auc[10], "val_auc20": 100 * auc[20],
-            "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts)),
-            "val_searched": float(searched)}
+    out = {"val_auc5": 100 * auc[5], "val_auc10": 100 * auc[10], "val_auc20": 100 * auc[20],
+           "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts)),
+           "val_searched": float(searched)}
+    if homographies:
+        h_auc = pose_auc(corner_errors, HOMOGRAPHY_AUC_THRESHOLDS_PX)
+        out.update({f"val_hauc{t:g}": 100 * h_auc[t] for t in HOMOGRAPHY_AUC_THRESHOLDS_PX})
+    return out
