@@ -95,8 +95,8 @@ class TrainingMixture:
 
     def render_family(self, family: str, seed: int) -> RGBDPair:
         """The pair of `seed` from one family, with the appearance changes of mix v2."""
-        if family in ("photo_planes_wide", "photo_planes_turned"):
-            pair = self._generator(family).render_pair(seed, family.removeprefix("photo_planes_"))
+        if family.startswith("photo_planes"):
+            pair = self._generator(family).render_pair(seed, _plane_kind(family))
         else:
             pair = self._generator(family).render_pair(seed)
         if family in ("rooms_v1", "photo_planes_v1"):  # the v1 distribution: no appearance changes
@@ -116,10 +116,13 @@ class TrainingMixture:
         family (the appearance changes are photometric, so they leave it alone)."""
         if not family.startswith("photo_planes"):
             raise ValueError(f"{family!r} is not a photo-plane family")
-        wide = family in ("photo_planes_wide", "photo_planes_turned")
-        kind = family.removeprefix("photo_planes_") if wide else "mild"
-        H0, H1 = self._generator(family).homographies(seed, kind)
+        H0, H1 = self._generator(family).homographies(seed, _plane_kind(family))
         return H1 @ np.linalg.inv(H0)
+
+
+def _plane_kind(family: str) -> str:
+    """PhotoPlanes' kind of a photo-plane family: photo_planes and photo_planes_v1 are the mild planes."""
+    return family.removeprefix("photo_planes_") if family in ("photo_planes_wide", "photo_planes_turned") else "mild"
 
 
 __all__ = ["FAMILIES", "MIXES", "TrainingMixture"]

@@ -68,7 +68,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             else [(family, args.size[0], args.size[1]) for family in args.family or VALIDATION_FAMILIES])
     if args.texture_dir is not None and not photo_paths(Path(args.texture_dir)):
         parser.error(f"--texture-dir {args.texture_dir}: no photos (.png / .jpg) there")
-    if args.texture_dir is None and any(family.startswith("photo_planes") for family, _, _ in runs):
+    if args.texture_dir is None and any(is_plane_family(family) for family, _, _ in runs):
         parser.error("the photo-plane family renders photos: give --texture-dir (e.g. ../shared/data/train-photos)")
     networks: list[tuple[str, STFMNet]] = []
     for spec in args.checkpoint:  # all loaded before the first (slow) family, so a bad path fails at once

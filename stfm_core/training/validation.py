@@ -11,16 +11,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..data.mixture import TrainingMixture
 from ..data.sample import RGBDPair
+from ..data.synthetic import VALIDATION_SEEDS
 from ..evaluation.estimators import OpenCVEstimator
-from ..evaluation.protocols import HOMOGRAPHY_AUC_THRESHOLDS_PX, HOMOGRAPHY_TOP_MATCHES
-from ..geometry import (
-    estimate_relative_pose,
-    homography_corner_error,
-    pose_auc,
-    relative_pose_error,
-    symmetric_epipolar_distance,
-)
+from ..evaluation.protocols import HOMOGRAPHY_AUC_THRESHOLDS_PX, HomographyProtocol, Matches
+from ..evaluation.types import EvalPair, HomographyGT
+from ..geometry import estimate_relative_pose, pose_auc, relative_pose_error, symmetric_epipolar_distance
 from ..matcher import Matcher
 from ..model import STFMNet
 
@@ -42,15 +39,20 @@ PROMOTION_SUITE: tuple[tuple[str, int, int], ...] = (
 PROMOTION_MAX_LOSS = 3.0
 
 
+@lru_cache(maxsize=2)
+def _validation_mixture(width: int, height: int, texture_dir: Optional[str]) -> TrainingMixture:
+    """One renderer per format: the pairs and their homographies come from the same generators (their photos
+    load once)."""
+    return TrainingMixture((width, height), texture_dir, "v2")
+
+
 @lru_cache(maxsize=8)
 def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[str],
                      family: str = "rooms_v1") -> tuple[RGBDPair, ...]:
     """The first `count` held-out seeds of one family. rooms_v1 (the default, and what the training log
     reports) is the validation of every run so far: rooms without rotation or appearance changes; the
     other families are those of data mix v2 (``data/mixture.py``) with its appearance changes."""
-    from ..data.mixture import TrainingMixture
-    from ..data.synthetic import VALIDATION_SEEDS
-    mixture = TrainingMixture((width, height), texture_dir, "v2")
+    mixture = _validation_mixture(width, height, texture_dir)
     return tuple(mixture.render_family(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
 
 
@@ -58,9 +60,7 @@ def validation_pairs(count: int, width: int, height: int, texture_dir: Optional[
 def validation_homographies(count: int, width: int, height: int, texture_dir: Optional[str],
                             family: str) -> tuple[np.ndarray, ...]:
     """The exact H_0to1 of each of ``validation_pairs(...)`` for a photo-plane family."""
-    from ..data.mixture import TrainingMixture
-    from ..data.synthetic import VALIDATION_SEEDS
-    mixture = TrainingMixture((width, height), texture_dir, "v2")
+    mixture = _validation_mixture(width, height, texture_dir)
     return tuple(mixture.plane_homography(family, seed) for seed in list(VALIDATION_SEEDS)[:count])
 
 
@@ -76,16 +76,17 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
     rotation / scale search included); AUC in percent, and how many pairs the search matched in another
     view. With `progress`, a progress bar of that name on stderr.
 
-    Photo-plane families also get the homography protocol of the real planar sets (`stfm eval`'s
-    HomographyProtocol: RANSAC H from the 1000 most confident matches, AUC of the mean corner error at
-    3 / 5 / 10 px, ``val_hauc*``): relative pose is ambiguous for a plane seen near head-on (the
+    Photo-plane families are also scored by `stfm eval`'s HomographyProtocol, as the real planar sets are
+    (RANSAC H from the 1000 most confident matches, AUC of the mean corner error at 3 / 5 / 10 px,
+    ``val_hauc*``): relative pose is ambiguous for a plane seen near head-on (the
     essential matrix of a planar scene has two solutions), so the pose AUC there says little about
     sub-pixel precision."""
     was_training = net.training
     matcher = Matcher(net.config, _model=net, device=device)
-    errors, precisions, counts, searched, corner_errors = [], [], [], 0, []
+    errors, precisions, counts, searched = [], [], [], 0
     pairs = validation_pairs(count, width, height, texture_dir, family)
     homographies = validation_homographies(count, width, height, texture_dir, family) if is_plane_family(family) else ()
+    planar, estimator, planar_results = HomographyProtocol(), OpenCVEstimator(), []
     for k, pair in enumerate(tqdm(pairs, desc=progress, unit="pair", file=sys.stderr, leave=False,
                                   disable=progress is None)):
         result = matcher.match(pair.image0, pair.image1, pair.depth0, pair.depth1)
@@ -94,11 +95,9 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
         counts.append(len(k0))
         dist = symmetric_epipolar_distance(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
         precisions.append(float(np.mean(dist < 5e-4)) if len(k0) else 0.0)
-        if homographies:
-            top = np.argsort(-result.confidence, kind="stable")[:HOMOGRAPHY_TOP_MATCHES]
-            H = OpenCVEstimator().homography(k0[top], k1[top])
-            corner = homography_corner_error(H, homographies[k], width, height) if H is not None else np.inf
-            corner_errors.append(corner if np.isfinite(corner) else np.inf)
+        if homographies:  # the pair is already at the protocol's short side at 640x480: no prepare()
+            scored = EvalPair(pair.name, pair.image0, pair.image1, HomographyGT(homographies[k]))
+            planar_results.append(planar.evaluate(scored, Matches(k0, k1, result.confidence, 0.0), estimator))
         pose = estimate_relative_pose(k0, k1, pair.K0, pair.K1)
         if pose is None:
             errors.append(np.inf)
@@ -112,6 +111,6 @@ def validate(net: STFMNet, count: int, width: int, height: int, texture_dir: Opt
            "val_precision": 100 * float(np.mean(precisions)), "val_matches": float(np.mean(counts)),
            "val_searched": float(searched)}
     if homographies:
-        h_auc = pose_auc(corner_errors, HOMOGRAPHY_AUC_THRESHOLDS_PX)
-        out.update({f"val_hauc{t:g}": 100 * h_auc[t] for t in HOMOGRAPHY_AUC_THRESHOLDS_PX})
+        summary = planar.summarize(planar_results)
+        out.update({f"val_hauc{t:g}": summary[f"auc@{t:g}"] for t in HOMOGRAPHY_AUC_THRESHOLDS_PX})
     return out
